@@ -1,0 +1,1 @@
+"""mfsjax: multi-fidelity simulators for multi-agent RL (MFS-MARL) in JAX."""

@@ -1,0 +1,21 @@
+"""The multi-vehicle simulator at switchable fidelity (SPEC §1): pure functions on SimState.
+
+Every function is jit-able with the config static (`jax.jit(step, static_argnames="cfg")`),
+vmap-able over environments and scan-able over time. `numpy_sim` is the host twin.
+"""
+
+from mfsjax.sim.config import SimConfig
+from mfsjax.sim.dynamics import arc, collisions, step, target_distance
+from mfsjax.sim.laser import lidar, observe, ray_angles
+from mfsjax.sim.numpy_sim import (np_lidar, np_make_state, np_naive_policy, np_observe, np_step,
+                                  to_numpy)
+from mfsjax.sim.policy import naive_policy
+from mfsjax.sim.scenes import crossing_scene, head_on_scene, make_state, place_points, reset
+from mfsjax.sim.state import SimState, StepInfo
+
+__all__ = [
+    "SimConfig", "SimState", "StepInfo", "arc", "collisions", "crossing_scene", "head_on_scene",
+    "lidar", "make_state", "naive_policy", "np_lidar", "np_make_state", "np_naive_policy",
+    "np_observe", "np_step", "observe", "place_points", "ray_angles", "reset", "step",
+    "target_distance", "to_numpy",
+]

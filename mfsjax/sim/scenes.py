@@ -1,0 +1,98 @@
+"""Scene generators: random training scenes and crossing "puzzle" scenes (JAX, jit-able)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mfsjax.sim.config import SimConfig
+from mfsjax.sim.state import SimState
+
+N_CANDIDATES = 32  # rejection-sampling candidates per placed point
+
+
+def make_state(pose, target, cfg: SimConfig) -> SimState:
+    """A state from explicit poses (n, 3) as x, y, theta and targets (n, 2); all active."""
+    pose = jnp.asarray(pose, dtype=jnp.float32)
+    target = jnp.asarray(target, dtype=jnp.float32)
+    n = cfg.n_vehicles
+    if pose.shape[-2:] != (n, 3):
+        raise ValueError(f"pose has shape {pose.shape}: allowed (..., {n}, 3) for n_vehicles={n}")
+    if target.shape[-2:] != (n, 2):
+        raise ValueError(f"target has shape {target.shape}: allowed (..., {n}, 2)")
+    return SimState(pose=pose, target=target, active=jnp.ones(pose.shape[:-1], dtype=bool))
+
+
+def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anchor_dist=0.0):
+    """Give every point with placed=False a random free position, one after another.
+
+    A new point keeps min_dist from every placed point (including the ones placed before it in
+    this call) and, when `anchor` (n, 2) is given, anchor_dist from its own anchor. The first
+    of N_CANDIDATES uniform candidates that fits is taken, else the one with the most room.
+    Returns the (n, 2) positions.
+    """
+    n = points.shape[0]
+    low = cfg.arena_half_size - cfg.vehicle_radius
+    keys = jax.random.split(key, n)
+    for i in range(n):
+        candidates = jax.random.uniform(keys[i], (N_CANDIDATES, 2), minval=-low, maxval=low)
+        gap = jnp.sqrt(jnp.sum((candidates[:, None, :] - points[None, :, :]) ** 2, axis=-1))
+        others = placed & (jnp.arange(n) != i)
+        room = jnp.min(jnp.where(others[None, :], gap - min_dist, jnp.inf), axis=-1)
+        if anchor is not None:
+            room = jnp.minimum(room, jnp.linalg.norm(candidates - anchor[i], axis=-1) - anchor_dist)
+        fits = room > 0
+        choice = jnp.where(jnp.any(fits), jnp.argmax(fits), jnp.argmax(room))
+        points = points.at[i].set(jnp.where(placed[i], points[i], candidates[choice]))
+        placed = placed.at[i].set(True)
+    return points
+
+
+def random_heading(key, n):
+    return jax.random.uniform(key, (n,), minval=-jnp.pi, maxval=jnp.pi)
+
+
+def reset(key, cfg: SimConfig) -> SimState:
+    """A random training scene: vehicles at least 3 r apart (a margin over the crash distance),
+    targets as far apart and at least cfg.min_target_distance from their own vehicle."""
+    n = cfg.n_vehicles
+    k_pos, k_theta, k_target = jax.random.split(key, 3)
+    gap = 3 * cfg.vehicle_radius  # a margin over the crash distance 2 r
+    none = jnp.zeros(n, dtype=bool)
+    position = place_points(k_pos, jnp.zeros((n, 2)), none, gap, cfg)
+    target = place_points(k_target, jnp.zeros((n, 2)), none, gap, cfg, anchor=position,
+                          anchor_dist=cfg.min_target_distance)
+    pose = jnp.concatenate([position, random_heading(k_theta, n)[:, None]], axis=-1)
+    return make_state(pose, target, cfg)
+
+
+def crossing_scene(key, cfg: SimConfig, radius: float = 1.0, jitter: float = 0.3,
+                   heading_noise: float = 0.3) -> SimState:
+    """A puzzle: vehicles around a circle, each heading across it to a target near the
+    opposite side, so their direct paths meet in the middle.
+
+    Angles are evenly spread with `jitter` (fraction of the spacing) of noise, the target is
+    the opposite point with the same jitter, headings point at the target +- heading_noise.
+    """
+    n = cfg.n_vehicles
+    k_rot, k_start, k_end, k_head = jax.random.split(key, 4)
+    spacing = 2 * jnp.pi / n
+    base = jax.random.uniform(k_rot, (), maxval=2 * jnp.pi) + spacing * jnp.arange(n)
+    start = base + jitter * spacing * jax.random.uniform(k_start, (n,), minval=-0.5, maxval=0.5)
+    end = base + jnp.pi + jitter * spacing * jax.random.uniform(
+        k_end, (n,), minval=-0.5, maxval=0.5)
+    on_circle = lambda a: radius * jnp.stack([jnp.cos(a), jnp.sin(a)], axis=-1)
+    position, target = on_circle(start), on_circle(end)
+    aim = target - position
+    heading = jnp.arctan2(aim[:, 1], aim[:, 0]) + heading_noise * jax.random.uniform(
+        k_head, (n,), minval=-1.0, maxval=1.0)
+    return make_state(jnp.concatenate([position, heading[:, None]], axis=-1), target, cfg)
+
+
+def head_on_scene(cfg: SimConfig, half_gap: float = 0.8, offset: float = 0.0) -> SimState:
+    """Two vehicles facing each other on the x axis, each with its target behind the other."""
+    if cfg.n_vehicles != 2:
+        raise ValueError(f"n_vehicles={cfg.n_vehicles}: head_on_scene needs n_vehicles=2")
+    pose = jnp.array([[-half_gap, offset, 0.0], [half_gap, -offset, jnp.pi]])
+    target = jnp.array([[half_gap, offset], [-half_gap, -offset]])
+    return make_state(pose, target, cfg)
