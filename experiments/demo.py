@@ -1,0 +1,53 @@
+"""The simulator demo: the naive policy drives a random scene, saved as a GIF with a summary."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from experiments.conf import ExperimentConfig, to_dataclass
+from mfsjax import sim
+
+
+@dataclass
+class Config(ExperimentConfig):
+    name: str = "demo"
+    steps: int = 60
+    gif: bool = True
+
+
+def run(cfg, run_dir: Path) -> dict:
+    sim_cfg = to_dataclass(sim.SimConfig, cfg.sim)
+    if cfg.experiment.steps < 1:
+        raise ValueError(f"experiment.steps={cfg.experiment.steps} is invalid: allowed >= 1")
+
+    @jax.jit
+    def rollout(key):
+        def body(state, _):
+            next_state, info = sim.step(state, sim.naive_policy(state, sim_cfg), sim_cfg)
+            return next_state, (state, info)
+        return jax.lax.scan(body, sim.reset(key, sim_cfg), None, length=cfg.experiment.steps)
+
+    key = jax.random.PRNGKey(cfg.seed)
+    jax.block_until_ready(rollout(key))
+    start = time.perf_counter()
+    _, (states, infos) = jax.block_until_ready(rollout(key))
+    seconds = time.perf_counter() - start
+    results = {
+        "arrivals": int(np.sum(infos.arrived)),
+        "crashes": int(np.sum(infos.crashed)),
+        "vehicles": sim_cfg.n_vehicles,
+        "steps": cfg.experiment.steps,
+        "vehicle_steps_per_s": sim_cfg.n_vehicles * cfg.experiment.steps / seconds,
+    }
+    if cfg.experiment.gif:
+        from mfsjax.sim.render import save_gif
+        save_gif(states, sim_cfg, run_dir / "episode.gif")
+        results["gif"] = str(run_dir / "episode.gif")
+    print("naive policy: {arrivals} arrivals, {crashes} crashes of {vehicles} vehicles in "
+          "{steps} steps, {vehicle_steps_per_s:.0f} vehicle-steps/s".format(**results))
+    return results
