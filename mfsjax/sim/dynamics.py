@@ -6,6 +6,9 @@ the device simulator and the one the depth-first search calls on the host are th
 
 from __future__ import annotations
 
+import math
+
+import jax
 import jax.numpy as jnp
 
 from mfsjax.sim.config import SimConfig
@@ -20,42 +23,9 @@ def controls(action, cfg: SimConfig, xp=jnp):
     return v, omega
 
 
-def arc(pose, v, omega, duration: float, xp=jnp):
-    """Exact motion along the circular arc of constant (v, omega) for `duration` seconds.
-
-    The chord of the arc has length v*h*sinc(dtheta/2) at heading theta + dtheta/2, which is
-    exact and stays finite as omega -> 0 (a straight line).
-    """
-    theta = pose[..., 2]
-    dtheta = omega * duration
-    chord = v * duration * xp.sinc(dtheta / (2 * xp.pi))
-    mid = theta + dtheta / 2
-    new_theta = xp.arctan2(xp.sin(theta + dtheta), xp.cos(theta + dtheta))
-    return xp.stack([pose[..., 0] + chord * xp.cos(mid), pose[..., 1] + chord * xp.sin(mid),
-                     new_theta], axis=-1)
-
-
-def pairwise_sq_dist(points, xp=jnp):
-    """(..., n, n) squared distances between the points (..., n, 2)."""
-    diff = points[..., :, None, :] - points[..., None, :, :]
-    return xp.sum(diff * diff, axis=-1)
-
-
-def collisions(pose, active, cfg: SimConfig, xp=jnp):
-    """(..., n) bool: active vehicles whose disc overlaps another active one (or a wall)."""
-    n = active.shape[-1]
-    others = active[..., None, :] & ~xp.eye(n, dtype=bool)
-    close = pairwise_sq_dist(pose[..., :2], xp) < (2 * cfg.vehicle_radius) ** 2
-    hit = active & xp.any(close & others, axis=-1)
-    if cfg.walls:
-        limit = cfg.arena_half_size - cfg.vehicle_radius
-        hit = hit | (active & xp.any(xp.abs(pose[..., :2]) > limit, axis=-1))
-    return hit
-
-
-def target_distance(pose, target, xp=jnp):
-    delta = target - pose[..., :2]
-    return xp.sqrt(xp.sum(delta * delta, axis=-1))
+def wrap_angle(angle):
+    """Angle in [-pi, pi)."""
+    return angle - 2 * math.pi * ((angle + math.pi) // (2 * math.pi))
 
 
 def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, StepInfo]:
@@ -64,25 +34,75 @@ def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, Ste
     action: (..., n, 2) [a_vel, a_phi]. A vehicle that crashes or arrives becomes inactive at
     that sub-step: it stops, stops colliding and is invisible to lasers. A crash takes
     precedence over an arrival in the same sub-step. Inactive vehicles ignore their actions.
+    Under constant controls every sub-step turns by the same angle, so the chord of each arc is
+    one fixed rotation of the previous one: no trigonometry inside the sub-step loop.
     """
     v, omega = controls(action, cfg, xp)
     h = cfg.dt / cfg.substeps
-    pose, active = state.pose, state.active
-    start_distance = target_distance(pose, state.target, xp)
-    crashed = xp.zeros_like(active)
-    arrived = xp.zeros_like(active)
-    for _ in range(cfg.substeps):
-        pose = xp.where(active[..., None], arc(pose, v, omega, h, xp), pose)
-        crash_now = collisions(pose, active, cfg, xp)
-        reach_now = active & ~crash_now & (
-            target_distance(pose, state.target, xp) < cfg.reach_radius)
-        crashed = crashed | crash_now
-        arrived = arrived | reach_now
-        active = active & ~crash_now & ~reach_now
-    moved = state.active
-    shaping = xp.where(
-        moved, cfg.progress_coef * (start_distance - target_distance(pose, state.target, xp)), 0.0)
+    x, y, theta = state.pose[..., 0], state.pose[..., 1], state.pose[..., 2]
+    tx, ty = state.target[..., 0], state.target[..., 1]
+    half = omega * h / 2
+    sin_half, cos_half = xp.sin(half), xp.cos(half)
+    small = xp.abs(half) < 1e-6
+    chord = v * h * xp.where(small, 1.0, sin_half / xp.where(small, 1.0, half))
+    cos_turn, sin_turn = 1 - 2 * sin_half ** 2, 2 * sin_half * cos_half
+    cos_t, sin_t = xp.cos(theta), xp.sin(theta)
+    chord_x = chord * (cos_t * cos_half - sin_t * sin_half)
+    chord_y = chord * (sin_t * cos_half + cos_t * sin_half)
+    start_distance = xp.sqrt((tx - x) ** 2 + (ty - y) ** 2)
+    no = xp.zeros_like(state.active)
+
+    def substep(carry):
+        x, y, chord_x, chord_y, active, crashed, arrived, moves = carry
+        x = xp.where(active, x + chord_x, x)
+        y = xp.where(active, y + chord_y, y)
+        moves = moves + active
+        chord_x, chord_y = (cos_turn * chord_x - sin_turn * chord_y,
+                            sin_turn * chord_x + cos_turn * chord_y)
+        crash_now = collisions(x, y, active, cfg, xp)
+        reach_now = active & ~crash_now & ((tx - x) ** 2 + (ty - y) ** 2 < cfg.reach_radius ** 2)
+        return (x, y, chord_x, chord_y, active & ~crash_now & ~reach_now, crashed | crash_now,
+                arrived | reach_now, moves)
+
+    carry = (x, y, chord_x, chord_y, state.active, no, no, xp.zeros(no.shape, dtype=x.dtype))
+    x, y, _, _, active, crashed, arrived, moves = _repeat(substep, carry, cfg.substeps, xp)
+    theta = wrap_angle(theta + moves * 2 * half)
+    end_distance = xp.sqrt((tx - x) ** 2 + (ty - y) ** 2)
+    shaping = xp.where(state.active, cfg.progress_coef * (start_distance - end_distance), 0.0)
     reward = shaping + cfg.r_reach * arrived + cfg.r_crash * crashed
     info = StepInfo(reward=reward, shaping=shaping, crashed=crashed, arrived=arrived,
                     active=active)
+    pose = xp.stack([x, y, theta], axis=-1)
     return state.replace(pose=pose, active=active), info
+
+
+def _repeat(body, carry, times: int, xp):
+    """body applied `times` times: a compiled loop under JAX (unrolling the sub-steps lets XLA
+    recompute the chain in every consumer), a plain loop under NumPy."""
+    if xp is jnp:
+        return jax.lax.fori_loop(0, times, lambda _, c: body(c), carry)
+    for _ in range(times):
+        carry = body(carry)
+    return carry
+
+
+def collisions(x, y, active, cfg: SimConfig, xp=jnp):
+    """(..., n) bool: active vehicles whose disc overlaps another active one's (or a wall).
+
+    x, y: (..., n) centres. Pairs are looped over (n is small) so each operation runs over
+    the environments.
+    """
+    n = active.shape[-1]
+    limit = (2 * cfg.vehicle_radius) ** 2
+    columns = [xp.zeros_like(active[..., 0]) for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1, n):
+            touch = ((x[..., i] - x[..., j]) ** 2 + (y[..., i] - y[..., j]) ** 2 < limit) & \
+                active[..., i] & active[..., j]
+            columns[i] = columns[i] | touch
+            columns[j] = columns[j] | touch
+    hit = xp.stack(columns, axis=-1)
+    if cfg.walls:
+        wall = cfg.arena_half_size - cfg.vehicle_radius
+        hit = hit | (active & ((xp.abs(x) > wall) | (xp.abs(y) > wall)))
+    return hit

@@ -3,14 +3,17 @@
 A ray needs no trigonometry per obstacle: with d_k the ray's unit direction (a rotation of a
 constant table by the vehicle's heading) and c the obstacle centre relative to the ray origin,
 the ray meets the disc iff t = c.d_k > 0 and |c|^2 - t^2 < r^2, at t - sqrt(r^2 - |c|^2 + t^2).
+Obstacles are looped over (n is small) so each operation runs over the long ray axis.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mfsjax.sim.config import SimConfig
+from mfsjax.sim.policy import target_in_vehicle_frame
 from mfsjax.sim.state import SimState
 
 
@@ -26,29 +29,41 @@ def lidar(state: SimState, cfg: SimConfig, xp=jnp):
     cfg.laser_range. The vehicle itself and inactive vehicles are not seen.
     """
     n, k = state.active.shape[-1], cfg.n_laser
-    pose = state.pose
+    x, y, theta = state.pose[..., 0], state.pose[..., 1], state.pose[..., 2]
     if k == 0:
-        return xp.full(pose.shape[:-1] + (0,), cfg.laser_range, dtype=pose.dtype)
-    base = ray_angles(k)
-    cos_b, sin_b = np.cos(base).astype(np.float32), np.sin(base).astype(np.float32)
-    cos_t, sin_t = xp.cos(pose[..., 2:3]), xp.sin(pose[..., 2:3])
-    ray_x = cos_t * cos_b - sin_t * sin_b  # (..., n, k)
-    ray_y = sin_t * cos_b + cos_t * sin_b
-    rel = pose[..., None, :, :2] - pose[..., :, None, :2]  # (..., i, j, 2): centre j from i
-    along = ray_x[..., :, :, None] * rel[..., :, None, :, 0] + \
-        ray_y[..., :, :, None] * rel[..., :, None, :, 1]  # (..., i, k, j)
-    centre_sq = xp.sum(rel * rel, axis=-1)[..., :, None, :]
-    gap = cfg.vehicle_radius ** 2 - centre_sq + along * along  # > 0 iff the ray's line meets disc
-    visible = (state.active[..., None, :] & ~xp.eye(n, dtype=bool))[..., :, None, :]
-    hit = visible & (along > 0) & (gap > 0)
-    distance = xp.where(hit, along - xp.sqrt(xp.where(hit, gap, 0.0)), cfg.laser_range)
-    ranges = xp.min(distance, axis=-1)
+        return xp.full(x.shape + (0,), cfg.laser_range, dtype=x.dtype)
+    ray_x, ray_y = _materialise(ray_directions(theta, k, xp), xp)
+    radius_sq = cfg.vehicle_radius ** 2
+    ranges = xp.full(ray_x.shape, cfg.laser_range, dtype=ray_x.dtype)
+    for j in range(n):
+        dx, dy = x[..., j:j + 1] - x, y[..., j:j + 1] - y  # (..., n): vehicle j from each i
+        visible = state.active[..., j:j + 1] & (np.arange(n) != j)
+        centre_sq = xp.where(visible, dx * dx + dy * dy, np.inf)[..., None]
+        along = ray_x * dx[..., None] + ray_y * dy[..., None]
+        gap = radius_sq - centre_sq + along * along  # > 0 iff the ray's line meets the disc
+        hit = (along > 0) & (gap > 0)
+        ranges = xp.minimum(ranges, xp.where(hit, along - xp.sqrt(xp.maximum(gap, 0.0)),
+                                             cfg.laser_range))
     if cfg.walls:
-        ranges = xp.minimum(ranges, _wall_distance(pose[..., :2], ray_x, ray_y, cfg, xp))
+        ranges = xp.minimum(ranges, _wall_distance(x, y, ray_x, ray_y, cfg, xp))
     return xp.clip(ranges, 0.0, cfg.laser_range)
 
 
-def _wall_distance(position, ray_x, ray_y, cfg: SimConfig, xp):
+def ray_directions(theta, n_laser: int, xp=jnp):
+    """Unit vectors (..., n, n_laser) x and y of every ray: the constant table rotated by theta."""
+    base = ray_angles(n_laser)
+    cos_b, sin_b = np.cos(base).astype(np.float32), np.sin(base).astype(np.float32)
+    cos_t, sin_t = xp.cos(theta)[..., None], xp.sin(theta)[..., None]
+    return cos_t * cos_b - sin_t * sin_b, sin_t * cos_b + cos_t * sin_b
+
+
+def _materialise(arrays, xp):
+    """Keep XLA from fusing the ray table into the per-obstacle loop, where it would compute
+    the heading's cosine and sine again for every ray and every obstacle."""
+    return jax.lax.optimization_barrier(arrays) if xp is jnp else arrays
+
+
+def _wall_distance(x, y, ray_x, ray_y, cfg: SimConfig, xp):
     """Distance from inside the arena to its boundary along each ray."""
     a = cfg.arena_half_size
     tiny = 1e-9
@@ -58,7 +73,7 @@ def _wall_distance(position, ray_x, ray_y, cfg: SimConfig, xp):
         return xp.where(xp.abs(d) > tiny, (bound - p[..., None]) / xp.where(
             xp.abs(d) > tiny, d, 1.0), cfg.laser_range)
 
-    return xp.minimum(axis(position[..., 0], ray_x), axis(position[..., 1], ray_y))
+    return xp.minimum(axis(x, ray_x), axis(y, ray_y))
 
 
 def laser_block_index(cfg: SimConfig) -> np.ndarray:
@@ -73,14 +88,12 @@ def observe(state: SimState, cfg: SimConfig, xp=jnp):
     laser block divided by laser_range: with fewer rays than slots each reading is repeated,
     with no rays the block is constant 1 (paper footnote 1), so one policy fits every level.
     """
-    pose = state.pose
-    delta = state.target - pose[..., :2]
-    cos_t, sin_t = xp.cos(pose[..., 2]), xp.sin(pose[..., 2])
-    scale = 2 * cfg.arena_half_size
-    local = xp.stack([(cos_t * delta[..., 0] + sin_t * delta[..., 1]) / scale,
-                      (-sin_t * delta[..., 0] + cos_t * delta[..., 1]) / scale], axis=-1)
+    local = target_in_vehicle_frame(state, xp) / (2 * cfg.arena_half_size)
     if cfg.n_laser == 0:
-        block = xp.ones(pose.shape[:-1] + (cfg.obs_laser_dim,), dtype=local.dtype)
+        block = xp.ones(local.shape[:-1] + (cfg.obs_laser_dim,), dtype=local.dtype)
     else:
-        block = lidar(state, cfg, xp)[..., laser_block_index(cfg)] / cfg.laser_range
+        ranges = lidar(state, cfg, xp)
+        if cfg.n_laser != cfg.obs_laser_dim:
+            ranges = ranges[..., laser_block_index(cfg)]
+        block = ranges / cfg.laser_range
     return xp.concatenate([local, block.astype(local.dtype)], axis=-1)

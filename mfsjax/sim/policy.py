@@ -8,10 +8,16 @@ from mfsjax.sim.config import SimConfig
 from mfsjax.sim.state import SimState
 
 
+def target_in_vehicle_frame(state: SimState, xp=jnp):
+    """(..., n, 2) each target relative to its vehicle, x ahead and y to the left."""
+    delta = state.target - state.pose[..., :2]
+    cos_t, sin_t = xp.cos(state.pose[..., 2]), xp.sin(state.pose[..., 2])
+    return xp.stack([cos_t * delta[..., 0] + sin_t * delta[..., 1],
+                     -sin_t * delta[..., 0] + cos_t * delta[..., 1]], axis=-1)
+
+
 def naive_policy(state: SimState, cfg: SimConfig, xp=jnp):
     """(..., n, 2) full speed ahead, steering (saturated) at the target's bearing."""
-    delta = state.target - state.pose[..., :2]
-    bearing = xp.arctan2(delta[..., 1], delta[..., 0]) - state.pose[..., 2]
-    bearing = xp.arctan2(xp.sin(bearing), xp.cos(bearing))
-    steer = xp.clip(bearing / cfg.max_steer, -1.0, 1.0)
+    local = target_in_vehicle_frame(state, xp)
+    steer = xp.clip(xp.arctan2(local[..., 1], local[..., 0]) / cfg.max_steer, -1.0, 1.0)
     return xp.stack([xp.ones_like(steer), steer], axis=-1)

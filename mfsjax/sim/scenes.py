@@ -48,16 +48,22 @@ def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anc
     return points
 
 
+def spawn_gap(cfg: SimConfig) -> float:
+    """Distance kept between spawned vehicles (and between targets): 3 r, a margin over the
+    crash distance 2 r."""
+    return 3 * cfg.vehicle_radius
+
+
 def random_heading(key, n):
     return jax.random.uniform(key, (n,), minval=-jnp.pi, maxval=jnp.pi)
 
 
 def reset(key, cfg: SimConfig) -> SimState:
-    """A random training scene: vehicles at least 3 r apart (a margin over the crash distance),
-    targets as far apart and at least cfg.min_target_distance from their own vehicle."""
+    """A random training scene: vehicles spawn_gap apart, targets as far apart and at least
+    cfg.min_target_distance from their own vehicle; headings uniform."""
     n = cfg.n_vehicles
     k_pos, k_theta, k_target = jax.random.split(key, 3)
-    gap = 3 * cfg.vehicle_radius  # a margin over the crash distance 2 r
+    gap = spawn_gap(cfg)
     none = jnp.zeros(n, dtype=bool)
     position = place_points(k_pos, jnp.zeros((n, 2)), none, gap, cfg)
     target = place_points(k_target, jnp.zeros((n, 2)), none, gap, cfg, anchor=position,
