@@ -1,0 +1,452 @@
+"""Simulator throughput at every fidelity: JAX (jit + vmap + scan) beside a Python loop over the
+NumPy twin and, when installed, VMAS's navigation scenario on CPU.
+
+    python -m benchmarks.sim_bench            # the full grid (a few minutes on 2 cores)
+    python -m benchmarks.sim_bench --quick    # a small subset (seconds)
+
+Each rollout step is naive policy -> step -> observe for every environment. JAX times the warm
+(second) call of one jitted, vmapped, lax.scan-ned rollout, median of --repeats, with
+block_until_ready. NumPy steps one environment at a time, as a plain Python simulator runs; for
+large E it times --numpy-envs of them and scales (its rate per vehicle does not depend on E).
+VMAS runs its own navigation scenario (holonomic agents, 2 physics sub-steps fixed by the
+scenario, a lidar of the same rays, range and disc radius) with a naive go-to-goal action,
+denormals flushed to zero as XLA does. Other load on the machine slows every column: the
+JSON records the load average.
+Prints tables and writes JSON (default benchmarks/results/sim_bench.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfsjax import sim
+
+N_VEHICLES = 4
+LASER_LEVELS = (0, 8, 32, 128)
+ENV_COUNTS = (1, 64, 1024, 4096)
+HF_SUBSTEPS = 10
+PAPER_EPISODE_SECONDS = {0: 6.11 / 36, 8: 6.11 / 7, 32: None, 128: 6.11}  # paper Fig. 9
+TARGET_VEHICLE_STEPS = 3_000_000  # issue 2, at E=4096, 4 vehicles, 128 rays
+TARGET_SPEEDUP = 100
+DEFAULT_OUT = Path(__file__).parent / "results" / "sim_bench.json"
+
+
+class Fidelity(NamedTuple):
+    n_laser: int
+    substeps: int
+
+    @property
+    def label(self) -> str:
+        return f"{self.n_laser} rays x{self.substeps}" + (" (LF)" if self.is_lf else "")
+
+    @property
+    def is_lf(self) -> bool:
+        return self.n_laser == 0 and self.substeps == 1
+
+
+LF = Fidelity(0, 1)
+
+
+def fidelities(lasers) -> list[Fidelity]:
+    """Every laser level at HF_SUBSTEPS, then the LF setting (no rays, one sub-step)."""
+    return [Fidelity(k, HF_SUBSTEPS) for k in lasers] + [LF]
+
+
+def bench_config(fidelity: Fidelity, n_vehicles: int = N_VEHICLES) -> sim.SimConfig:
+    return sim.SimConfig(n_vehicles=n_vehicles, n_laser=fidelity.n_laser,
+                         substeps=fidelity.substeps)
+
+
+def initial_states(cfg: sim.SimConfig, n_envs: int, seed: int = 0) -> sim.SimState:
+    """(n_envs, ...) random training scenes, the same at every fidelity (so one compile)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_envs)
+    return _batched_reset(keys, cfg.replace(n_laser=0, substeps=1))
+
+
+_batched_reset = jax.jit(jax.vmap(sim.reset, in_axes=(0, None)), static_argnums=1)
+
+
+def make_rollout(cfg: sim.SimConfig, steps: int) -> Callable[[sim.SimState], jax.Array]:
+    """A jitted rollout of `steps` naive-policy steps from batched states (E, n, ...).
+
+    Returns each environment's summed reward and observation, so that nothing is left unused
+    for the compiler to drop.
+    """
+    def one_env(state):
+        def body(carry, _):
+            state, total = carry
+            state, info = sim.step(state, sim.naive_policy(state, cfg), cfg)
+            total = total + jnp.sum(info.reward) + jnp.sum(sim.observe(state, cfg))
+            return (state, total), None
+        (_, total), _ = jax.lax.scan(body, (state, jnp.float32(0)), None, length=steps)
+        return total
+    return jax.jit(jax.vmap(one_env))
+
+
+MIN_SAMPLE_SECONDS = 0.1  # a timing sample repeats a fast call until it lasts this long
+
+
+def median_seconds(run: Callable[[], object], repeats: int) -> float:
+    """Median wall time of one call of run() over `repeats` samples, after a warm-up call.
+
+    Calls much shorter than MIN_SAMPLE_SECONDS are repeated within each sample (as timeit's
+    autorange does), so that timer and dispatch jitter do not dominate.
+    """
+    run()  # the warm-up: under jax it compiles
+    times = [_seconds(run, 1)]
+    calls = max(1, int(MIN_SAMPLE_SECONDS / max(times[0], 1e-9)))
+    if calls > 1:
+        times = []
+    while len(times) < repeats:
+        times.append(_seconds(run, calls))
+    return statistics.median(times)
+
+
+def _seconds(run: Callable[[], object], calls: int) -> float:
+    start = time.perf_counter()
+    for _ in range(calls):
+        run()
+    return (time.perf_counter() - start) / calls
+
+
+def jax_seconds(cfg: sim.SimConfig, n_envs: int, steps: int, repeats: int) -> float:
+    rollout = make_rollout(cfg, steps)
+    states = initial_states(cfg, n_envs)
+    return median_seconds(lambda: jax.block_until_ready(rollout(states)), repeats)
+
+
+def numpy_episode(state: sim.SimState, cfg: sim.SimConfig, steps: int) -> float:
+    """One environment for `steps` steps of the NumPy twin; its summed reward and observation."""
+    total = 0.0
+    for _ in range(steps):
+        state, info = sim.np_step(state, sim.np_naive_policy(state, cfg), cfg)
+        total += float(np.sum(info.reward)) + float(np.sum(sim.np_observe(state, cfg)))
+    return total
+
+
+def unbatch(states: sim.SimState, keep_axis: bool = False) -> list[sim.SimState]:
+    """The environments of a batched state one by one (each (1, n, ...) with keep_axis)."""
+    index = (lambda i: slice(i, i + 1)) if keep_axis else (lambda i: i)
+    return [jax.tree.map(lambda x, i=i: x[index(i)], states)
+            for i in range(states.active.shape[0])]
+
+
+def numpy_seconds(cfg: sim.SimConfig, n_envs: int, steps: int, repeats: int) -> float:
+    """Seconds for a Python loop to step n_envs environments one after another."""
+    envs = unbatch(sim.to_numpy(initial_states(cfg, n_envs, seed=1)))
+    return median_seconds(lambda: [numpy_episode(env, cfg, steps) for env in envs], repeats)
+
+
+def vmas_available() -> str | None:
+    """None when VMAS can run, else why not."""
+    try:
+        import torch  # noqa: F401
+        import vmas  # noqa: F401
+    except ImportError as error:
+        return f"vmas not installed ({error.name}); pip install -e .[bench]"
+    return None
+
+
+def vmas_seconds(n_laser: int, n_envs: int, steps: int, repeats: int,
+                 cfg: sim.SimConfig) -> float:
+    """Seconds for `steps` steps of VMAS navigation with the same agents, rays and envs."""
+    import torch
+    import vmas
+
+    torch.set_flush_denormal(True)  # as XLA does on CPU; without it VMAS slows ~10x as it runs
+    env = vmas.make_env("navigation", num_envs=n_envs, device="cpu", continuous_actions=True,
+                        seed=0, n_agents=cfg.n_vehicles, n_lidar_rays=n_laser,
+                        lidar_range=cfg.laser_range, agent_radius=cfg.vehicle_radius,
+                        world_spawning_x=cfg.arena_half_size,
+                        world_spawning_y=cfg.arena_half_size)
+    observations = env.reset()
+
+    def run():
+        nonlocal observations
+        for _ in range(steps):
+            to_goal = [-obs[:, 4:6] for obs in observations]  # obs[4:6] is pos - goal
+            actions = [v / torch.clamp(torch.linalg.vector_norm(v, dim=-1, keepdim=True), 1e-6)
+                       for v in to_goal]
+            observations, *_ = env.step(actions)
+
+    with torch.no_grad():
+        run()  # a first warm-up: VMAS allocates on its first steps
+        return median_seconds(run, repeats)
+
+
+class Row(NamedTuple):
+    """One fidelity and E; us_per_transition is microseconds per environment step."""
+
+    n_laser: int
+    substeps: int
+    n_envs: int
+    steps: int
+    jax_vehicle_steps_per_s: float
+    jax_us_per_transition: float
+    numpy_vehicle_steps_per_s: float | None
+    numpy_us_per_transition: float | None
+    numpy_envs_timed: int | None
+    vmas_vehicle_steps_per_s: float | None
+    vmas_us_per_transition: float | None
+
+
+def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
+    cfg = bench_config(fidelity)
+    n = cfg.n_vehicles
+
+    def rates(seconds, envs, steps):
+        return n * envs * steps / seconds, 1e6 * seconds / (envs * steps)
+
+    jax_rate = rates(jax_seconds(cfg, n_envs, args.steps, args.repeats), n_envs, args.steps)
+    numpy_rate, numpy_envs = (None, None), None
+    if not args.no_numpy:
+        numpy_envs = min(n_envs, args.numpy_envs)
+        numpy_rate = rates(numpy_seconds(cfg, numpy_envs, args.numpy_steps, args.repeats),
+                           numpy_envs, args.numpy_steps)
+    vmas_rate = (None, None)
+    if args.vmas and not fidelity.is_lf:
+        vmas_rate = rates(vmas_seconds(fidelity.n_laser, n_envs, args.vmas_steps, args.repeats,
+                                       cfg), n_envs, args.vmas_steps)
+    return Row(fidelity.n_laser, fidelity.substeps, n_envs, args.steps, *jax_rate, *numpy_rate,
+               numpy_envs, *vmas_rate)
+
+
+def cost_ratios(rows: list[Row]) -> list[dict]:
+    """Per implementation and E: time per transition at each fidelity over LF and over no rays
+    at the same sub-steps (the paper's ratio is 128 rays over none: 36)."""
+    out = []
+    for impl in ("jax", "numpy", "vmas"):
+        for n_envs in sorted({r.n_envs for r in rows}):
+            cost = {(r.n_laser, r.substeps): getattr(r, f"{impl}_us_per_transition")
+                    for r in rows if r.n_envs == n_envs}
+            for (k, sub), us in cost.items():
+                if us is None or (k, sub) == tuple(LF):
+                    continue
+                lf, no_rays = cost.get(tuple(LF)), cost.get((0, sub))
+                out.append({"impl": impl, "n_envs": n_envs, "n_laser": k, "substeps": sub,
+                            "over_lf": us / lf if lf else None,
+                            "over_no_rays": us / no_rays if no_rays else None})
+    return out
+
+
+def fidelity_cost(args) -> list[dict]:
+    """Seconds for `episodes` naive episodes of the paper preset at E=1, per fidelity (paper
+    Fig. 9: 6.11 s at 128 rays). Episodes start from prepared scenes: resets are not timed."""
+    paper = sim.SimConfig()
+    out = []
+    for fidelity in fidelities(args.lasers):
+        cfg = paper.replace(n_laser=fidelity.n_laser, substeps=fidelity.substeps)
+        starts = initial_states(cfg, args.episodes, seed=2)
+        episodes = unbatch(starts, keep_axis=True)
+        rollout = make_rollout(cfg, cfg.max_steps)
+        jax_s = median_seconds(
+            lambda: [jax.block_until_ready(rollout(e)) for e in episodes], args.repeats)
+        numpy_s, numpy_episodes = None, None
+        if not args.no_numpy:
+            numpy_episodes = min(args.episodes, args.numpy_episodes)
+            host = unbatch(sim.to_numpy(starts))[:numpy_episodes]
+            start = time.perf_counter()
+            for state in host:
+                numpy_episode(state, cfg, cfg.max_steps)
+            numpy_s = (time.perf_counter() - start) * args.episodes / numpy_episodes
+        out.append({"n_laser": fidelity.n_laser, "substeps": fidelity.substeps,
+                    "n_vehicles": cfg.n_vehicles, "episode_steps": cfg.max_steps,
+                    "episodes": args.episodes, "jax_seconds": jax_s, "numpy_seconds": numpy_s,
+                    "numpy_episodes_timed": numpy_episodes,
+                    "paper_seconds": None if fidelity.is_lf else PAPER_EPISODE_SECONDS.get(
+                        fidelity.n_laser)})
+    return out
+
+
+def fmt(value, spec: str = ".3g") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def markdown_table(header: list[str], lines: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(header)]
+    row = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths)) + " |"
+    return "\n".join([row(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|",
+                      *map(row, lines)])
+
+
+def throughput_table(rows: list[Row]) -> str:
+    header = ["fidelity", "E", "jax veh-steps/s", "jax us/transition", "numpy veh-steps/s",
+              "numpy envs timed", "jax/numpy", "vmas veh-steps/s", "jax/vmas"]
+    lines = []
+    for r in rows:
+        ratio = lambda other: None if other is None else r.jax_vehicle_steps_per_s / other
+        lines.append([Fidelity(r.n_laser, r.substeps).label, str(r.n_envs),
+                      fmt(r.jax_vehicle_steps_per_s), fmt(r.jax_us_per_transition),
+                      fmt(r.numpy_vehicle_steps_per_s), fmt(r.numpy_envs_timed, "d"),
+                      fmt(ratio(r.numpy_vehicle_steps_per_s), ".0f"),
+                      fmt(r.vmas_vehicle_steps_per_s),
+                      fmt(ratio(r.vmas_vehicle_steps_per_s), ".1f")])
+    return markdown_table(header, lines)
+
+
+def ratio_table(ratios: list[dict]) -> str:
+    """One line per implementation and E: cost over LF (over 0 rays) at each fidelity."""
+    levels = sorted({(r["n_laser"], r["substeps"]) for r in ratios})
+    groups = sorted({(r["impl"], r["n_envs"]) for r in ratios}, key=lambda g: (
+        ("jax", "numpy", "vmas").index(g[0]), g[1]))
+    header = ["impl", "E"] + [Fidelity(*level).label for level in levels]
+    cell = {(r["impl"], r["n_envs"], r["n_laser"], r["substeps"]): r for r in ratios}
+    lines = []
+    for impl, n_envs in groups:
+        found = [cell.get((impl, n_envs, *level)) for level in levels]
+        lines.append([impl, str(n_envs)] + [
+            "-" if r is None else f"{fmt(r['over_lf'], '.2f')} ({fmt(r['over_no_rays'], '.2f')})"
+            for r in found])
+    return markdown_table(header, lines)
+
+
+def fidelity_cost_table(costs: list[dict]) -> str:
+    """Seconds per fidelity, with each implementation's cost over LF and over 0 rays x10."""
+    by_level = {(c["n_laser"], c["substeps"]): c for c in costs}
+    lf, no_rays = by_level.get(tuple(LF)), by_level.get((0, HF_SUBSTEPS))
+    over = lambda c, base, key: None if base is None or c[key] is None else c[key] / base[key]
+    header = ["fidelity", "jax s", "jax / LF", "numpy s", "numpy / LF", "numpy / no rays",
+              "paper s", "paper / no rays"]
+    lines = [[Fidelity(c["n_laser"], c["substeps"]).label, fmt(c["jax_seconds"]),
+              fmt(over(c, lf, "jax_seconds"), ".2f"), fmt(c["numpy_seconds"]),
+              fmt(over(c, lf, "numpy_seconds"), ".2f"),
+              fmt(over(c, no_rays, "numpy_seconds"), ".2f"), fmt(c["paper_seconds"]),
+              fmt(None if c["paper_seconds"] is None else c["paper_seconds"]
+                  / PAPER_EPISODE_SECONDS[0], ".1f")] for c in costs]
+    return markdown_table(header, lines)
+
+
+def target_check(rows: list[Row]) -> dict:
+    """Issue 2's targets at E=4096, 4 vehicles, 128 rays, HF sub-steps."""
+    (row,) = [r for r in rows if (r.n_envs, r.n_laser, r.substeps) == (4096, 128, HF_SUBSTEPS)
+              ] or [None]
+    if row is None:
+        return {"measured": False}
+    speedup = (None if row.numpy_vehicle_steps_per_s is None
+               else row.jax_vehicle_steps_per_s / row.numpy_vehicle_steps_per_s)
+    return {"measured": True, "jax_vehicle_steps_per_s": row.jax_vehicle_steps_per_s,
+            "target_vehicle_steps_per_s": TARGET_VEHICLE_STEPS,
+            "vehicle_steps_met": row.jax_vehicle_steps_per_s >= TARGET_VEHICLE_STEPS,
+            "speedup_over_numpy": speedup, "target_speedup": TARGET_SPEEDUP,
+            "speedup_met": None if speedup is None else speedup >= TARGET_SPEEDUP}
+
+
+def run(args) -> dict:
+    """The whole benchmark for parsed arguments; returns what is written as JSON."""
+    vmas_reason = vmas_available() if not args.no_vmas else "disabled by --no-vmas"
+    args.vmas = vmas_reason is None
+    rows = []
+    for fidelity in fidelities(args.lasers):
+        for n_envs in args.envs:
+            rows.append(throughput_row(fidelity, n_envs, args))
+            print(f"  measured {fidelity.label}, E={n_envs}", file=sys.stderr, flush=True)
+    results = {
+        "meta": {"jax": jax.__version__, "backend": jax.default_backend(),
+                 "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
+                 "machine": platform.processor() or platform.machine(),
+                 "load_average_at_start": os.getloadavg(), "n_vehicles": N_VEHICLES, "args": {k: v for k, v in vars(args).items()},
+                 "vmas": vmas_reason or _vmas_version(),
+                 "method": "naive policy -> step -> observe per step; jax: warm call, median "
+                           "of repeats; numpy: envs one at a time, numpy_envs_timed of E timed "
+                           "and scaled; vmas: navigation scenario on CPU, its 2 sub-steps"},
+        "throughput": [r._asdict() for r in rows],
+        "cost_ratios": cost_ratios(rows),
+        "fidelity_cost": [] if args.no_fidelity_cost else fidelity_cost(args),
+        "targets": target_check(rows),
+    }
+    results["meta"]["load_average_at_end"] = os.getloadavg()
+    return results
+
+
+def _vmas_version() -> str:
+    import torch
+    import vmas
+    return f"vmas {vmas.__version__}, torch {torch.__version__} on CPU"
+
+
+def report(results: dict) -> str:
+    """The printed tables of a run's results."""
+    meta = results["meta"]
+    parts = [f"mfsjax simulator benchmark: {meta['n_vehicles']} vehicles, jax {meta['jax']} on "
+             f"{meta['backend']} ({meta['cpu_count']} CPUs); VMAS: {meta['vmas']}",
+             f"rollout of {meta['args']['steps']} steps (numpy {meta['args']['numpy_steps']}, "
+             f"vmas {meta['args']['vmas_steps']}); {meta['method']}",
+             "load average (1, 5, 15 min) at start {}, at end {}: other work on the machine "
+             "slows every column".format(*(tuple(round(x, 2) for x in meta[k]) for k in (
+                 "load_average_at_start", "load_average_at_end"))), "",
+             throughput_table([Row(**r) for r in results["throughput"]]), "",
+             "cost per transition over LF (0 rays, 1 sub-step), in brackets over 0 rays at the "
+             "same sub-steps (paper: 128 rays / none = 36)", ratio_table(results["cost_ratios"])]
+    if results["fidelity_cost"]:
+        c = results["fidelity_cost"][0]
+        parts += ["", f"fidelity cost: {c['episodes']} naive episodes of the paper preset "
+                      f"({c['n_vehicles']} vehicles, {c['episode_steps']} steps), E=1 "
+                      f"(numpy: {c['numpy_episodes_timed']} timed and scaled)",
+                  fidelity_cost_table(results["fidelity_cost"])]
+    t = results["targets"]
+    if t["measured"]:
+        parts += ["", f"target at E=4096, 128 rays: {t['jax_vehicle_steps_per_s']:.3g} "
+                      f"vehicle-steps/s (>= {t['target_vehicle_steps_per_s']:.0e}: "
+                      f"{'met' if t['vehicle_steps_met'] else 'NOT met'}); "
+                      f"{fmt(t['speedup_over_numpy'], '.0f')}x the NumPy loop (>= "
+                      f"{t['target_speedup']}x: {'met' if t['speedup_met'] else 'NOT met'})"]
+    return "\n".join(parts)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="a subset: E in {1, 64}, rays in {0, 128}, short rollouts")
+    parser.add_argument("--envs", type=int, nargs="+", help=f"default {ENV_COUNTS}")
+    parser.add_argument("--lasers", type=int, nargs="+", help=f"default {LASER_LEVELS}")
+    parser.add_argument("--steps", type=int, help="steps per jax rollout (default 100)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--numpy-envs", type=int, help="envs the NumPy loop times (default 4)")
+    parser.add_argument("--numpy-steps", type=int, help="steps per NumPy env (default 100)")
+    parser.add_argument("--vmas-steps", type=int, help="steps per VMAS timing (default 10)")
+    parser.add_argument("--episodes", type=int, help="fidelity-cost episodes (default 100)")
+    parser.add_argument("--numpy-episodes", type=int,
+                        help="fidelity-cost episodes the NumPy loop times (default 100)")
+    parser.add_argument("--no-numpy", action="store_true")
+    parser.add_argument("--no-vmas", action="store_true")
+    parser.add_argument("--no-fidelity-cost", action="store_true")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+    defaults = (dict(envs=[1, 64], lasers=[0, 128], steps=20, numpy_envs=2, numpy_steps=20,
+                     vmas_steps=3, episodes=5, numpy_episodes=2) if args.quick else
+                dict(envs=list(ENV_COUNTS), lasers=list(LASER_LEVELS), steps=100, numpy_envs=4,
+                     numpy_steps=100, vmas_steps=10, episodes=100, numpy_episodes=100))
+    for name, value in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    for name in ("repeats", "steps", "numpy_envs", "numpy_steps", "vmas_steps", "episodes",
+                 "numpy_episodes"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
+    return args
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    results = run(args)
+    print(report(results))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1, default=str))
+    print(f"\nwrote {args.out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
