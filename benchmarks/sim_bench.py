@@ -351,7 +351,8 @@ def run(args) -> dict:
     for fidelity in fidelities(args.lasers):
         for n_envs in args.envs:
             rows.append(throughput_row(fidelity, n_envs, args))
-            print(f"  measured {fidelity.label}, E={n_envs}", file=sys.stderr, flush=True)
+            if not args.quiet:
+                print(f"  measured {fidelity.label}, E={n_envs}", file=sys.stderr, flush=True)
     results = {
         "meta": {"jax": jax.__version__, "backend": jax.default_backend(),
                  "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
@@ -422,6 +423,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--no-numpy", action="store_true")
     parser.add_argument("--no-vmas", action="store_true")
     parser.add_argument("--no-fidelity-cost", action="store_true")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
     defaults = (dict(envs=[1, 64], lasers=[0, 128], steps=20, numpy_envs=2, numpy_steps=20,
