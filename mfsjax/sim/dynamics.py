@@ -10,7 +10,9 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from mfsjax.sim.arrays import materialise
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.state import SimState, StepInfo
 
@@ -24,8 +26,9 @@ def controls(action, cfg: SimConfig, xp=jnp):
 
 
 def wrap_angle(angle):
-    """Angle in [-pi, pi)."""
-    return angle - 2 * math.pi * ((angle + math.pi) // (2 * math.pi))
+    """The same angle in [-pi, pi], for floats, NumPy and JAX arrays (np.round defers to the
+    array's own round; rounding is several times cheaper than a float modulo under XLA)."""
+    return angle - 2 * math.pi * np.round(angle / (2 * math.pi))
 
 
 def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, StepInfo]:
@@ -41,12 +44,12 @@ def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, Ste
     h = cfg.dt / cfg.substeps
     x, y, theta = state.pose[..., 0], state.pose[..., 1], state.pose[..., 2]
     tx, ty = state.target[..., 0], state.target[..., 1]
-    half = omega * h / 2
-    sin_half, cos_half = xp.sin(half), xp.cos(half)
+    half, v = materialise((omega * h / 2, v), xp)
+    sin_half, cos_half, cos_t, sin_t = materialise(
+        (xp.sin(half), xp.cos(half), xp.cos(theta), xp.sin(theta)), xp)
     small = xp.abs(half) < 1e-6
     chord = v * h * xp.where(small, 1.0, sin_half / xp.where(small, 1.0, half))
     cos_turn, sin_turn = 1 - 2 * sin_half ** 2, 2 * sin_half * cos_half
-    cos_t, sin_t = xp.cos(theta), xp.sin(theta)
     chord_x = chord * (cos_t * cos_half - sin_t * sin_half)
     chord_y = chord * (sin_t * cos_half + cos_t * sin_half)
     start_distance = xp.sqrt((tx - x) ** 2 + (ty - y) ** 2)

@@ -3,15 +3,18 @@
 A ray needs no trigonometry per obstacle: with d_k the ray's unit direction (a rotation of a
 constant table by the vehicle's heading) and c the obstacle centre relative to the ray origin,
 the ray meets the disc iff t = c.d_k > 0 and |c|^2 - t^2 < r^2, at t - sqrt(r^2 - |c|^2 + t^2).
-Obstacles are looped over (n is small) so each operation runs over the long ray axis.
+Obstacles are looped over (n is small) so each operation runs over the long ray axis. Active
+discs never overlap (they would have crashed), so the chords a ray cuts are disjoint and
+ordered like their midpoints t: the nearest hit is the hit of least t, and one square root per
+ray suffices.
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mfsjax.sim.arrays import materialise
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.policy import target_in_vehicle_frame
 from mfsjax.sim.state import SimState
@@ -32,18 +35,20 @@ def lidar(state: SimState, cfg: SimConfig, xp=jnp):
     x, y, theta = state.pose[..., 0], state.pose[..., 1], state.pose[..., 2]
     if k == 0:
         return xp.full(x.shape + (0,), cfg.laser_range, dtype=x.dtype)
-    ray_x, ray_y = _materialise(ray_directions(theta, k, xp), xp)
+    ray_x, ray_y = materialise(ray_directions(theta, k, xp), xp)
     radius_sq = cfg.vehicle_radius ** 2
-    ranges = xp.full(ray_x.shape, cfg.laser_range, dtype=ray_x.dtype)
+    nearest = xp.full(ray_x.shape, np.inf, dtype=ray_x.dtype)  # `along` of the nearest hit
+    nearest_gap = xp.zeros(ray_x.shape, dtype=ray_x.dtype)
     for j in range(n):
         dx, dy = x[..., j:j + 1] - x, y[..., j:j + 1] - y  # (..., n): vehicle j from each i
         visible = state.active[..., j:j + 1] & (np.arange(n) != j)
         centre_sq = xp.where(visible, dx * dx + dy * dy, np.inf)[..., None]
         along = ray_x * dx[..., None] + ray_y * dy[..., None]
         gap = radius_sq - centre_sq + along * along  # > 0 iff the ray's line meets the disc
-        hit = (along > 0) & (gap > 0)
-        ranges = xp.minimum(ranges, xp.where(hit, along - xp.sqrt(xp.maximum(gap, 0.0)),
-                                             cfg.laser_range))
+        nearer = (along > 0) & (gap > 0) & (along < nearest)
+        nearest = xp.where(nearer, along, nearest)
+        nearest_gap = xp.where(nearer, gap, nearest_gap)
+    ranges = xp.where(nearest < np.inf, nearest - xp.sqrt(nearest_gap), cfg.laser_range)
     if cfg.walls:
         ranges = xp.minimum(ranges, _wall_distance(x, y, ray_x, ray_y, cfg, xp))
     return xp.clip(ranges, 0.0, cfg.laser_range)
@@ -55,12 +60,6 @@ def ray_directions(theta, n_laser: int, xp=jnp):
     cos_b, sin_b = np.cos(base).astype(np.float32), np.sin(base).astype(np.float32)
     cos_t, sin_t = xp.cos(theta)[..., None], xp.sin(theta)[..., None]
     return cos_t * cos_b - sin_t * sin_b, sin_t * cos_b + cos_t * sin_b
-
-
-def _materialise(arrays, xp):
-    """Keep XLA from fusing the ray table into the per-obstacle loop, where it would compute
-    the heading's cosine and sine again for every ray and every obstacle."""
-    return jax.lax.optimization_barrier(arrays) if xp is jnp else arrays
 
 
 def _wall_distance(x, y, ray_x, ray_y, cfg: SimConfig, xp):
