@@ -1,0 +1,20 @@
+"""Local puzzles (paper IV.A-C): detect them in HF rollouts, solve them by depth-first search on
+the LF simulator, and mix the plans into the exploration policy."""
+
+from mfsjax.puzzle.actions import (ACTIONS, INVERSE, CombinedOrder, action_index,
+                                   combined_actions, combined_order, preference_queue,
+                                   prior_action, target_in_frame)
+from mfsjax.puzzle.detector import (T_H, History, Puzzle, PuzzleFlags, detect, extract_puzzles,
+                                    init_history, record)
+from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand
+from mfsjax.puzzle.mixer import (PlanBuffer, advance, following, init_plans, install_plans,
+                                 mixed_action)
+from mfsjax.puzzle.search import Plan, SearchConfig, SearchEdge, solve
+
+__all__ = [
+    "ACTIONS", "INVERSE", "T_H", "CombinedOrder", "Expansion", "History", "Plan", "PlanBuffer",
+    "Puzzle", "PuzzleFlags", "SearchConfig", "SearchEdge", "action_index", "advance",
+    "child_state", "combined_actions", "combined_order", "crashes", "detect", "expand",
+    "extract_puzzles", "following", "init_history", "init_plans", "install_plans",
+    "mixed_action", "preference_queue", "prior_action", "record", "solve", "target_in_frame",
+]

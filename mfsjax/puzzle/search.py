@@ -1,0 +1,194 @@
+"""The local puzzle solver: depth-first search on the low-fidelity simulator (paper IV.B, Fig. 6).
+
+From the puzzle's state the search takes children in the combined-action order (ascending sum
+of queue positions, the all-prior child first); a child repeats its combined action t_multi LF
+steps; a child in which vehicles crash is pruned; a vehicle that arrives is parked (it leaves
+the world, as in the bare simulator); the search succeeds when every vehicle has arrived and
+fails when the budget t_max of LF steps is spent, when the tree is exhausted, or never goes
+deeper than the plan horizon. The defaults are the paper's algorithm; the options are the
+improvements the `dfs_table` experiment reports separately.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from mfsjax.puzzle.actions import (ACTION_SETS, ACTIONS, INVERSE, combined_order,
+                                   preference_queue)
+from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand
+from mfsjax.sim.config import SimConfig
+
+
+def _require(ok: bool, field: str, value, allowed: str) -> None:
+    if not ok:
+        raise ValueError(f"SearchConfig.{field}={value!r} is invalid: allowed {allowed}")
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Settings of the depth-first search; the defaults are the paper's algorithm.
+
+    horizon: the longest plan in MDP steps (a node at depth d has children only while
+    (d + 1) * t_multi <= horizon); 100 is the paper preset's episode length, which a plan
+    must fit in; None is unbounded, as in the authors' code. n_actions 6 = {forward, backward} x {left, straight,
+    right} (Figure 5); 3 = the authors' code, the prior and the two other steering choices at
+    its speed sign. drop_undo: skip the child that exactly retraces its parent's move (every
+    vehicle reverses its speed under the same lock), as the authors' code does.
+    prune_visited: skip a child whose state (each vehicle's pose on a grid of visited_grid
+    metres and radians, and which vehicles are parked) was reached before. margin: see
+    `mfsjax.puzzle.lf.expand`. record: keep every tried child in Plan.trace, for drawing.
+    """
+
+    t_multi: int = 2
+    t_max: int = 100  # budget in LF steps; each tried child costs t_multi
+    n_actions: int = 6
+    horizon: int | None = 100
+    drop_undo: bool = False
+    prune_visited: bool = False
+    visited_grid: tuple[float, float] = (0.05, 0.1)
+    margin: float = 1e-4
+    record: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("t_multi", "t_max"):
+            value = getattr(self, name)
+            _require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                     name, value, "an int >= 1")
+        _require(self.n_actions in ACTION_SETS, "n_actions", self.n_actions,
+                 f"one of {ACTION_SETS}")
+        _require(self.horizon is None or (isinstance(self.horizon, int) and self.horizon >= 1),
+                 "horizon", self.horizon, "None or an int >= 1")
+        _require(len(self.visited_grid) == 2 and all(g > 0 for g in self.visited_grid),
+                 "visited_grid", self.visited_grid, "two cell sizes > 0 (metres, radians)")
+        _require(isinstance(self.margin, (int, float)) and 0 <= self.margin < 0.01, "margin",
+                 self.margin, "a number in [0, 0.01) metres")
+
+
+class SearchEdge(NamedTuple):
+    """One child the search tried (recorded with record=True)."""
+
+    depth: int  # depth of the parent node
+    start: np.ndarray  # (n, 3) parent poses
+    end: np.ndarray  # (n, 3) poses after the child's t_multi steps
+    moving: np.ndarray  # (n,) bool: vehicles not parked at the parent
+    outcome: str  # "crash" (pruned), "visited" (pruned), "open" (pushed) or "success"
+
+
+class Plan(NamedTuple):
+    """The search's answer for one puzzle."""
+
+    success: bool
+    actions: np.ndarray  # (steps, n, 2) each vehicle's action per MDP step; zeros once parked
+    lf_steps: int  # LF steps spent (t_multi per tried child)
+    nodes: int  # nodes expanded (children generated), the root included
+    depth: int  # search actions in the plan; on failure the deepest node reached
+    trace: list[SearchEdge] | None  # every tried child, in order, with record=True
+
+
+class _Node:
+    __slots__ = ("pose", "active", "depth", "action", "expansion", "order", "cursor", "undo")
+
+    def __init__(self, pose, active, depth, action):
+        self.pose, self.active, self.depth, self.action = pose, active, depth, action
+        self.expansion: Expansion | None = None
+        self.cursor = 0
+
+
+def solve(pose, target, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
+          **options) -> Plan:
+    """Depth-first search for a crash-free plan that brings every vehicle to its target.
+
+    pose (n, 3), target (n, 2) are the puzzle's vehicles at t_start; cfg is their LF
+    SimConfig (cfg.n_vehicles == n, usually `SimConfig(...).lf()`). options: the other
+    fields of SearchConfig.
+    """
+    search = SearchConfig(t_multi=t_multi, t_max=t_max, **options)
+    pose = np.asarray(pose, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    n = cfg.n_vehicles
+    if pose.shape != (n, 3) or target.shape != (n, 2):
+        raise ValueError(f"pose {pose.shape} and target {target.shape}: allowed ({n}, 3) and "
+                         f"({n}, 2) for cfg.n_vehicles={n}")
+    max_depth = math.inf if search.horizon is None else search.horizon // t_multi
+    root = _Node(pose, np.ones(n, dtype=bool), 0, None)
+    stack = [root]
+    visited = {_key(root.pose, root.active, search.visited_grid)}
+    trace = [] if search.record else None
+    lf_steps = nodes = deepest = 0
+    while stack:
+        node = stack[-1]
+        if node.expansion is None:
+            if node.depth >= max_depth:
+                stack.pop()
+                continue
+            _expand(node, target, cfg, search)
+            nodes += 1
+        positions = _next_child(node)
+        if positions is None:
+            stack.pop()
+            continue
+        if lf_steps + t_multi > t_max:
+            break
+        lf_steps += t_multi
+        crashed = crashes(node.expansion, positions)
+        if crashed and trace is None:
+            continue
+        child_pose, child_active = child_state(node.expansion, positions, node.pose,
+                                               node.active)
+        outcome = "crash" if crashed else "open"
+        if not crashed and search.prune_visited:
+            key = _key(child_pose, child_active, search.visited_grid)
+            outcome = "visited" if key in visited else outcome
+            visited.add(key)
+        if not child_active.any() and outcome == "open":
+            outcome = "success"
+        if trace is not None:
+            trace.append(SearchEdge(node.depth, node.pose, child_pose, node.active, outcome))
+        if outcome in ("crash", "visited"):
+            continue
+        action = np.full(n, -1)
+        action[node.expansion.vehicles] = node.expansion.queue[
+            np.arange(len(positions)), positions]
+        stack.append(_Node(child_pose, child_active, node.depth + 1, action))
+        deepest = max(deepest, node.depth + 1)
+        if outcome == "success":
+            return Plan(True, _plan_actions(stack[1:], t_multi), lf_steps, nodes,
+                        len(stack) - 1, trace)
+    return Plan(False, np.zeros((0, n, 2)), lf_steps, nodes, deepest, trace)
+
+
+def _expand(node: _Node, target, cfg: SimConfig, search: SearchConfig) -> None:
+    vehicles = np.flatnonzero(node.active)
+    queue = [preference_queue(node.pose[i], target[i], cfg, search.n_actions) for i in vehicles]
+    node.expansion = expand(node.pose, target, vehicles, queue, cfg, search.t_multi,
+                            search.margin)
+    node.order = combined_order(len(vehicles), search.n_actions)
+    node.undo = None
+    if search.drop_undo and node.action is not None:
+        undo = [INVERSE[node.action[i]] for i in vehicles]
+        if all(u in q for u, q in zip(undo, queue)):
+            node.undo = tuple(q.index(u) for u, q in zip(undo, queue))
+
+
+def _next_child(node: _Node) -> tuple[int, ...] | None:
+    while node.cursor < len(node.order):
+        positions = node.order[node.cursor]
+        node.cursor += 1
+        if positions != node.undo:
+            return positions
+    return None
+
+
+def _key(pose, active, grid) -> tuple:
+    cell = np.floor(pose[active] / (grid[0], grid[0], grid[1])).astype(np.int64)
+    return (active.tobytes(), cell.tobytes())
+
+
+def _plan_actions(path: list[_Node], t_multi: int) -> np.ndarray:
+    moves = np.stack([np.where((node.action >= 0)[:, None], ACTIONS[node.action], 0.0)
+                      for node in path])
+    return np.repeat(moves, t_multi, axis=0)
