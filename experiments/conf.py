@@ -3,6 +3,11 @@
 Each experiment is a module `experiments/<name>.py` with a dataclass `Config` (a subclass of
 ExperimentConfig whose `name` is the module's) and `run(cfg, run_dir) -> dict`. Adding one is
 adding its name to EXPERIMENTS.
+
+Top-level fields shared by the training experiments: `method`, `seed` (the first seed),
+`seeds` (how many are trained together in one process), `resume` and the `train` node (the
+protocol: cycles, num_envs, eval_every, checkpoint_every, ...). `-m` sweeps run in parallel
+processes through the joblib launcher (`hydra/launcher=basic` runs them one after another).
 """
 
 from __future__ import annotations
@@ -15,9 +20,12 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
+from mfsjax.train import TrainConfig
 
-EXPERIMENTS = ("demo",)
+EXPERIMENTS = ("demo", "train")
+TOP_LEVEL_TRAIN_FIELDS = ("method", "seed", "seeds")  # TrainConfig fields set at the top level
 
 
 @dataclass
@@ -25,19 +33,29 @@ class ExperimentConfig:
     name: str = MISSING
 
 
+def _mutable(cls, exclude=()):
+    """A plain (non-frozen) dataclass with cls's fields and defaults, for OmegaConf."""
+    fields = [(f.name, f.type, field(default=f.default)) for f in dataclasses.fields(cls)
+              if f.name not in exclude]
+    return dataclasses.make_dataclass(cls.__name__ + "Node", fields)
+
+
+TrainNode = _mutable(TrainConfig, exclude=TOP_LEVEL_TRAIN_FIELDS)
+
+
 @dataclass
 class RunConfig:
     defaults: list[Any] = field(default_factory=lambda: [
-        "_self_", {"sim": "paper"}, {"experiment": "demo"}])
+        "_self_", {"sim": "paper"}, {"agent": "sac"}, {"experiment": "train"},
+        {"override hydra/launcher": "joblib"}])
     sim: Any = MISSING
+    agent: Any = MISSING
     experiment: Any = MISSING
     seed: int = 0
-
-
-def _mutable(cls):
-    """A plain (non-frozen) dataclass with cls's fields and defaults, for OmegaConf."""
-    fields = [(f.name, f.type, field(default=f.default)) for f in dataclasses.fields(cls)]
-    return dataclasses.make_dataclass(cls.__name__ + "Node", fields)
+    seeds: int = 1
+    method: str = "sac"
+    resume: bool = False
+    train: Any = field(default_factory=TrainNode)
 
 
 def register() -> ConfigStore:
@@ -45,6 +63,7 @@ def register() -> ConfigStore:
     cs.store(name="run", node=RunConfig)
     cs.store(group="sim", name="paper", node=_mutable(SimConfig))
     cs.store(group="sim", name="small", node=_mutable(SimConfig)(n_vehicles=2, n_laser=8))
+    cs.store(group="agent", name="sac", node=_mutable(SACConfig))
     for name in EXPERIMENTS:
         module = importlib.import_module(f"experiments.{name}")
         cs.store(group="experiment", name=name, node=module.Config)
@@ -54,3 +73,9 @@ def register() -> ConfigStore:
 def to_dataclass(cls, node: DictConfig):
     """Build (and so validate) one of the library's frozen configs from a config node."""
     return cls(**OmegaConf.to_container(node, resolve=True))
+
+
+def train_config(cfg: DictConfig) -> TrainConfig:
+    """The TrainConfig of a run: the `train` node plus the top-level method, seed and seeds."""
+    node = OmegaConf.to_container(cfg.train, resolve=True)
+    return TrainConfig(**node, **{name: cfg[name] for name in TOP_LEVEL_TRAIN_FIELDS})

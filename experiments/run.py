@@ -27,7 +27,7 @@ def main(cfg: DictConfig) -> None:
     module = importlib.import_module(f"experiments.{cfg.experiment.name}")
     try:
         results = module.run(cfg, run_dir)
-    except ValueError as error:
+    except (ValueError, NotImplementedError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))

@@ -1,0 +1,47 @@
+"""SAC losses as pure functions of parameters and a batch (Haarnoja et al. 2018, v2).
+
+The critic target bootstraps unless the transition is a true terminal: a time-limit truncation
+keeps its next observation and is bootstrapped through (the buffer stores the observation
+before any reset).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mfsjax.sac.config import SACConfig
+from mfsjax.sac.networks import Networks, sample_action
+from mfsjax.sac.replay_buffer import Transition
+
+
+class Losses(NamedTuple):
+    critic: Callable  # critic_params, target_params, actor_params, alpha, batch, key -> loss, aux
+    actor: Callable  # actor_params, critic_params, alpha, obs, key -> loss, log_prob (B,)
+    temperature: Callable  # log_alpha, log_prob (B,) -> loss
+
+
+def make_losses(networks: Networks, cfg: SACConfig) -> Losses:
+    def critic_loss(critic_params, target_params, actor_params, alpha, batch: Transition, key):
+        next_mean, next_log_std = networks.actor_apply(actor_params, batch.next_obs)
+        next_action, next_log_prob = sample_action(key, next_mean, next_log_std)
+        next_q = jnp.min(networks.critic_apply(target_params, batch.next_obs, next_action), axis=0)
+        bootstrap = 1.0 - batch.terminated.astype(next_q.dtype)
+        target = jax.lax.stop_gradient(
+            batch.reward + cfg.gamma * bootstrap * (next_q - alpha * next_log_prob))
+        q = networks.critic_apply(critic_params, batch.obs, batch.action)  # (2, B)
+        return jnp.mean(jnp.sum((q - target) ** 2, axis=0)) * 0.5, jnp.mean(q)
+
+    def actor_loss(actor_params, critic_params, alpha, obs, key):
+        mean, log_std = networks.actor_apply(actor_params, obs)
+        action, log_prob = sample_action(key, mean, log_std)
+        q = jnp.min(networks.critic_apply(critic_params, obs, action), axis=0)
+        return jnp.mean(alpha * log_prob - q), log_prob
+
+    def temperature_loss(log_alpha, log_prob):
+        entropy_gap = jax.lax.stop_gradient(-log_prob - cfg.target_entropy)
+        return jnp.mean(jnp.exp(log_alpha) * entropy_gap)
+
+    return Losses(critic=critic_loss, actor=actor_loss, temperature=temperature_loss)

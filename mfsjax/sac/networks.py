@@ -1,0 +1,114 @@
+"""The actor and the twin critics (flax Linen), shared by all vehicles, as init/apply pairs.
+
+The actor maps one vehicle's observation to a Gaussian over pre-tanh actions; the critic is two
+MLPs over (observation, action) with separate parameters, evaluated together by nn.vmap.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mfsjax.sac.config import SACConfig
+
+N_CRITICS = 2
+
+
+class MLP(nn.Module):
+    """Dense -> (LayerNorm) -> ReLU per hidden width."""
+
+    hidden: tuple[int, ...]
+    layer_norm: bool
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = nn.Dense(width)(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = nn.relu(x)
+        return x
+
+
+class Actor(nn.Module):
+    """(..., obs_dim) -> mean (..., action_dim), log_std (..., action_dim) of the pre-tanh action."""
+
+    hidden: tuple[int, ...]
+    layer_norm: bool
+    action_dim: int
+    log_std_min: float
+    log_std_max: float
+
+    @nn.compact
+    def __call__(self, obs):
+        x = MLP(self.hidden, self.layer_norm)(obs)
+        mean = nn.Dense(self.action_dim)(x)
+        log_std = jnp.clip(nn.Dense(self.action_dim)(x), self.log_std_min, self.log_std_max)
+        return mean, log_std
+
+
+class Critic(nn.Module):
+    """(..., obs_dim), (..., action_dim) -> Q (...,)."""
+
+    hidden: tuple[int, ...]
+    layer_norm: bool
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = MLP(self.hidden, self.layer_norm)(jnp.concatenate([obs, action], axis=-1))
+        return nn.Dense(1)(x)[..., 0]
+
+
+class TwinCritic(nn.Module):
+    """Two independent critics: -> Q (N_CRITICS, ...)."""
+
+    hidden: tuple[int, ...]
+    layer_norm: bool
+
+    @nn.compact
+    def __call__(self, obs, action):
+        twins = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
+                        in_axes=None, out_axes=0, axis_size=N_CRITICS)
+        return twins(self.hidden, self.layer_norm)(obs, action)
+
+
+class Networks(NamedTuple):
+    """Pure init/apply functions of the actor and the twin critic."""
+
+    actor_init: Callable  # key -> actor params
+    actor_apply: Callable  # params, obs (..., obs_dim) -> mean, log_std (..., action_dim)
+    critic_init: Callable  # key -> critic params (both critics)
+    critic_apply: Callable  # params, obs, action -> Q (N_CRITICS, ...)
+
+
+def make_networks(cfg: SACConfig, obs_dim: int, action_dim: int) -> Networks:
+    actor = Actor(cfg.hidden, cfg.layer_norm, action_dim, cfg.log_std_min, cfg.log_std_max)
+    critic = TwinCritic(cfg.hidden, cfg.layer_norm)
+    obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
+    return Networks(
+        actor_init=lambda key: actor.init(key, obs)["params"],
+        actor_apply=lambda params, o: actor.apply({"params": params}, o),
+        critic_init=lambda key: critic.init(key, obs, action)["params"],
+        critic_apply=lambda params, o, a: critic.apply({"params": params}, o, a),
+    )
+
+
+def squashed_log_prob(pre_tanh, mean, log_std):
+    """(...,) log-density of tanh(pre_tanh) when pre_tanh ~ N(mean, exp(log_std)^2) per axis.
+
+    The Jacobian term log(1 - tanh(u)^2) is written as 2 (log 2 - u - softplus(-2 u)), which
+    stays finite where tanh saturates.
+    """
+    z = (pre_tanh - mean) * jnp.exp(-log_std)
+    gaussian = -0.5 * z * z - log_std - 0.5 * jnp.log(2 * jnp.pi)
+    log_det = 2 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2 * pre_tanh))
+    return jnp.sum(gaussian - log_det, axis=-1)
+
+
+def sample_action(key, mean, log_std):
+    """A reparameterised tanh-Gaussian sample (..., action_dim) and its log-density (...,)."""
+    pre_tanh = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    return jnp.tanh(pre_tanh), squashed_log_prob(pre_tanh, mean, log_std)

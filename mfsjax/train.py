@@ -1,0 +1,561 @@
+"""The training loop of the paper's protocol (Algorithm 1 without the search, SPEC §7).
+
+A cycle rolls out `steps_per_cycle` HF transitions in each of E environments, stores every
+vehicle's transition in the replay buffer and runs `updates_per_cycle` SAC updates; an epoch is
+`eval_every` cycles followed by an evaluation of the trained policy alone (its mean action) on a
+fixed set of scenes. A whole set of seeds trains in one process: every device function is
+vmapped over a leading seed axis, and seeds and environments are sharded over the local devices.
+
+The pieces are pure jitted functions of a `TrainCarry` (`rollout_chunk`, `store_chunk`,
+`update_k`, `evaluate`) and `train` is the thin host loop between them (evaluation, metrics,
+checkpoints, progress), so the MFS method can add its mixed policy, puzzle detector and rewinds
+between the pieces. The acting policy is any `policy(params, obs, env_state, key) -> action`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from mfsjax import sim
+from mfsjax.env import EnvState, NavigationEnv
+from mfsjax.sac import (SAC, AgentState, ReplayBuffer, SACConfig, Transition, UpdateMetrics,
+                        buffer_add, buffer_init, make_sac)
+
+Array = Any
+METHODS = ("sac", "mfs", "expert")
+IMPLEMENTED_METHODS = ("sac",)
+EVAL_SEED = 7919  # the evaluation scenes: the same for every epoch, method and training seed
+
+
+def _require(ok: bool, field: str, value, allowed: str) -> None:
+    if not ok:
+        raise ValueError(f"TrainConfig.{field}={value!r} is invalid: allowed {allowed}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The protocol (paper V.D: 1000 cycles of 100 HF transitions and 20 updates, evaluated
+    every 10 cycles) and how a run is laid out: seeds, environments, checkpoints."""
+
+    method: str = "sac"  # one of METHODS; only "sac" is implemented so far
+    seed: int = 0  # the seeds trained together are seed, seed + 1, ..., seed + seeds - 1
+    seeds: int = 1
+    cycles: int = 1000
+    steps_per_cycle: int = 100  # HF steps per environment per cycle
+    updates_per_cycle: int = 20
+    eval_every: int = 10  # cycles per epoch; cycles must be a multiple of it
+    eval_episodes: int = 10  # evaluation scenes, each one episode of max_steps
+    num_envs: int = 1  # E environments rolled out together
+    checkpoint_every: int = 10  # epochs between checkpoints (0: none); the last is always saved
+    keep_checkpoints: int = 2
+
+    def __post_init__(self) -> None:
+        _require(self.method in METHODS, "method", self.method, f"one of {METHODS}")
+        positive = ("seeds", "cycles", "steps_per_cycle", "eval_every", "eval_episodes",
+                    "num_envs", "keep_checkpoints")
+        for name in positive + ("seed", "updates_per_cycle", "checkpoint_every"):
+            value = getattr(self, name)
+            _require(isinstance(value, int) and not isinstance(value, bool), name, value,
+                     "an int")
+        for name in positive:
+            _require(getattr(self, name) >= 1, name, getattr(self, name), "an int >= 1")
+        for name in ("seed", "updates_per_cycle", "checkpoint_every"):
+            _require(getattr(self, name) >= 0, name, getattr(self, name), "an int >= 0")
+        _require(self.cycles % self.eval_every == 0, "cycles", self.cycles,
+                 f"a multiple of eval_every ({self.eval_every})")
+
+    @property
+    def epochs(self) -> int:
+        return self.cycles // self.eval_every
+
+    def replace(self, **changes) -> "TrainConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def check_compatible(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig):
+    """Settings that are valid alone but not together."""
+    rows = train_cfg.steps_per_cycle * train_cfg.num_envs * sim_cfg.n_vehicles
+    if sac_cfg.buffer_size < rows:
+        raise ValueError(
+            f"SACConfig.buffer_size={sac_cfg.buffer_size} is invalid: allowed >= the rows one "
+            f"cycle stores (steps_per_cycle * num_envs * n_vehicles = {rows})")
+
+
+@struct.dataclass
+class TrainCarry:
+    """Everything one seed's run carries; vmapped runs add a leading (seeds,) axis."""
+
+    agent: AgentState  # SAC parameters, targets, temperature, optimisers, update count
+    buffer: ReplayBuffer  # (capacity, ...) per-vehicle transitions
+    env_state: EnvState  # (E, ...) the environments
+    obs: Array  # (E, n, obs_dim) their current observations
+    key: Array  # (2,) uint32 the run's PRNG key
+    env_steps: Array  # () int32 steps taken by each environment; HF samples = E * env_steps
+
+
+class Chunk(NamedTuple):
+    """What a rollout of T steps in E environments saw (leading (T, E) axes)."""
+
+    transitions: Transition  # (T, E, n, ...) per-vehicle transitions, next_obs before a reset
+    sim: sim.SimState  # (T, E, ...) the simulator state each step started from
+    t: Array  # (T, E) the episode step each step started from
+    crashed: Array  # (T, E, n) bool
+    arrived: Array  # (T, E, n) bool
+    shaping: Array  # (T, E, n) the progress part of the reward
+    truncated: Array  # (T, E) bool: the episode ended at this step (the env was then reset)
+    finite: Array  # () bool: every action was finite
+
+
+class ExploreParams(NamedTuple):
+    actor: Any  # actor parameters
+    uniform: Array  # () bool: warm-up, act uniformly at random
+
+
+class EvalMetrics(NamedTuple):
+    """Per evaluation episode (leading (episodes,) axis)."""
+
+    score: Array  # summed reward over the episode and all vehicles
+    score_unshaped: Array  # the same without the shaping term
+    reaches: Array  # (episodes, n) arrivals of each vehicle
+    crashes: Array  # (episodes, n) crashes of each vehicle
+
+
+class CycleMetrics(NamedTuple):
+    """Training-side numbers of one cycle, reduced on the device."""
+
+    reward: Array  # () mean per environment step and vehicle
+    reaches: Array  # () arrivals per vehicle per episode (episodes = T / max_steps)
+    crashes: Array  # () crashes per vehicle per episode
+
+
+def explore_policy(sac: SAC) -> Callable:
+    """The SAC acting policy: a tanh-Gaussian sample, or uniform actions during warm-up."""
+    def policy(params: ExploreParams, obs, env_state, key):
+        k_uniform, k_actor = jax.random.split(key)
+        uniform = jax.random.uniform(k_uniform, obs.shape[:-1] + (2,), minval=-1.0, maxval=1.0)
+        return jnp.where(params.uniform, uniform, sac.act(params.actor, obs, k_actor))
+    return policy
+
+
+def mean_policy(sac: SAC) -> Callable:
+    """The trained policy alone, deterministic: tanh of the Gaussian mean."""
+    return lambda actor_params, obs, env_state, key: sac.act_mean(actor_params, obs)
+
+
+def naive_env_policy(sim_cfg: sim.SimConfig) -> Callable:
+    """Every vehicle straight at its target (the reference for reaches per episode)."""
+    return lambda params, obs, env_state, key: sim.naive_policy(env_state.sim, sim_cfg)
+
+
+def make_rollout(env: NavigationEnv, policy: Callable, steps: int) -> Callable:
+    """rollout(policy_params, env_state (E), obs (E, n, o), key) -> (env_state, obs), Chunk.
+
+    Environments whose episode is truncated are reset after storing the transition, whose
+    next_obs stays the observation at the time limit (bootstrapped through, not terminal).
+    """
+    def rollout(params, env_state: EnvState, obs, key):
+        num_envs = obs.shape[0]
+
+        def body(carry, step_key):
+            env_state, obs = carry
+            k_act, k_step, k_reset = jax.random.split(step_key, 3)
+            action = policy(params, obs, env_state, k_act)
+            next_obs, next_state, reward, terminated, truncated, info = jax.vmap(env.step)(
+                jax.random.split(k_step, num_envs), env_state, action)
+            reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+            pick = lambda fresh, old: jnp.where(
+                truncated.reshape(truncated.shape + (1,) * (old.ndim - 1)), fresh, old)
+            carry = (jax.tree.map(pick, reset_state, next_state), pick(reset_obs, next_obs))
+            record = Chunk(
+                transitions=Transition(obs=obs, action=action, reward=reward, next_obs=next_obs,
+                                       terminated=terminated),
+                sim=env_state.sim, t=env_state.t, crashed=info["crashed"],
+                arrived=info["arrived"], shaping=info["shaping"], truncated=truncated,
+                finite=jnp.all(jnp.isfinite(action)))
+            return carry, record
+
+        (env_state, obs), chunk = jax.lax.scan(body, (env_state, obs),
+                                               jax.random.split(key, steps))
+        return (env_state, obs), chunk._replace(finite=jnp.all(chunk.finite))
+    return rollout
+
+
+def make_evaluate(env: NavigationEnv, policy: Callable, episodes: int) -> Callable:
+    """evaluate(policy_params) -> EvalMetrics over the fixed evaluation scenes (EVAL_SEED)."""
+    steps = env.cfg.max_steps
+    rollout = make_rollout(env, policy, steps)
+    episode_keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), episodes + 1)
+
+    def evaluate(params) -> EvalMetrics:
+        obs, env_state = jax.vmap(env.reset)(episode_keys[1:])
+        _, chunk = rollout(params, env_state, obs, episode_keys[0])
+        reward = chunk.transitions.reward
+        return EvalMetrics(score=jnp.sum(reward, axis=(0, 2)),
+                           score_unshaped=jnp.sum(reward - chunk.shaping, axis=(0, 2)),
+                           reaches=jnp.sum(chunk.arrived, axis=0),
+                           crashes=jnp.sum(chunk.crashed, axis=0))
+    return evaluate
+
+
+class Trainer(NamedTuple):
+    """The jitted, seed-vmapped, sharded pieces of one configuration."""
+
+    sac: SAC
+    env: NavigationEnv
+    init: Callable  # keys (S, 2) -> TrainCarry
+    rollout_chunk: Callable  # carry, uniform (bool) -> carry, Chunk (S, T, E, ...)
+    store_chunk: Callable  # carry, Chunk -> carry with the chunk's transitions in the buffer
+    update_k: Callable  # carry -> carry, UpdateMetrics (S, K)
+    evaluate: Callable  # actor params (S, ...) -> EvalMetrics (S, episodes, ...)
+    evaluate_naive: Callable  # () -> EvalMetrics (episodes, ...) of the naive policy
+    cycle_metrics: Callable  # Chunk -> CycleMetrics (S,)
+    shard: Callable  # carry -> the carry placed on the mesh
+    mesh: Mesh
+
+
+def make_mesh(seeds: int, num_envs: int, devices=None) -> Mesh:
+    """A (seed, env) mesh over the local devices: seeds take what divides them, envs the rest."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    seed_devices = math.gcd(seeds, len(devices))
+    env_devices = math.gcd(num_envs, len(devices) // seed_devices)
+    grid = np.array(devices[:seed_devices * env_devices]).reshape(seed_devices, env_devices)
+    return Mesh(grid, ("seed", "env"))
+
+
+def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
+    """Seeds split over the mesh's seed axis; environments also over its env axis."""
+    by_seed = NamedSharding(mesh, PartitionSpec("seed"))
+    by_env = NamedSharding(mesh, PartitionSpec("seed", "env"))
+    return TrainCarry(
+        agent=jax.tree.map(lambda _: by_seed, carry.agent),
+        buffer=jax.tree.map(lambda _: by_seed, carry.buffer),
+        env_state=jax.tree.map(lambda _: by_env, carry.env_state),
+        obs=by_env, key=by_seed, env_steps=by_seed)
+
+
+def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
+                 devices=None) -> Trainer:
+    check_compatible(train_cfg, sim_cfg, sac_cfg)
+    env = NavigationEnv(sim_cfg)
+    sac = make_sac(sac_cfg, env.obs_dim, env.action_dim)
+    rollout = make_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle)
+    evaluate_one = make_evaluate(env, mean_policy(sac), train_cfg.eval_episodes)
+    mesh = make_mesh(train_cfg.seeds, train_cfg.num_envs, devices)
+    num_envs, n = train_cfg.num_envs, sim_cfg.n_vehicles
+
+    def init_one(key) -> TrainCarry:
+        key, k_agent, k_env = jax.random.split(key, 3)
+        obs, env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
+        return TrainCarry(agent=sac.init(k_agent),
+                          buffer=buffer_init(sac_cfg.buffer_size, env.obs_dim, env.action_dim),
+                          env_state=env_state, obs=obs, key=key, env_steps=jnp.int32(0))
+
+    def rollout_one(carry: TrainCarry, uniform):
+        params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
+        key, k_roll = jax.random.split(carry.key)
+        (env_state, obs), chunk = rollout(params, carry.env_state, carry.obs, k_roll)
+        carry = carry.replace(env_state=env_state, obs=obs, key=key,
+                              env_steps=carry.env_steps + train_cfg.steps_per_cycle)
+        return carry, chunk
+
+    def store_one(carry: TrainCarry, chunk: Chunk):
+        rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), chunk.transitions)
+        return carry.replace(buffer=buffer_add(carry.buffer, rows))
+
+    def update_one(carry: TrainCarry):
+        key, k_update = jax.random.split(carry.key)
+        agent, metrics = sac.update_k(carry.agent, carry.buffer, k_update,
+                                      train_cfg.updates_per_cycle)
+        return carry.replace(agent=agent, key=key), metrics
+
+    def cycle_metrics_one(chunk: Chunk) -> CycleMetrics:
+        episodes = num_envs * n * train_cfg.steps_per_cycle / sim_cfg.max_steps
+        return CycleMetrics(reward=jnp.mean(chunk.transitions.reward),
+                            reaches=jnp.sum(chunk.arrived) / episodes,
+                            crashes=jnp.sum(chunk.crashed) / episodes)
+
+    abstract = jax.eval_shape(jax.vmap(init_one), jax.ShapeDtypeStruct((train_cfg.seeds, 2),
+                                                                         jnp.uint32))
+    sharding = carry_sharding(abstract, mesh)
+    constrain = lambda carry: jax.lax.with_sharding_constraint(carry, sharding)
+
+    def seeded(fn, carry_out=True, in_axes=0):
+        batched = jax.vmap(fn, in_axes=in_axes)
+        if not carry_out:
+            return jax.jit(batched)
+
+        def run(carry, *args):
+            out = batched(carry, *args)
+            return (constrain(out[0]),) + out[1:] if isinstance(out, tuple) else constrain(out)
+        return jax.jit(run, donate_argnums=0)
+
+    naive = make_evaluate(env, naive_env_policy(sim_cfg), train_cfg.eval_episodes)
+    return Trainer(
+        sac=sac, env=env,
+        init=jax.jit(lambda keys: constrain(jax.vmap(init_one)(keys))),
+        rollout_chunk=seeded(rollout_one, in_axes=(0, None)),
+        store_chunk=seeded(store_one),
+        update_k=seeded(update_one),
+        evaluate=seeded(evaluate_one, carry_out=False),
+        evaluate_naive=jax.jit(lambda: naive(None)),
+        cycle_metrics=seeded(cycle_metrics_one, carry_out=False),
+        shard=lambda carry: jax.device_put(carry, sharding),
+        mesh=mesh)
+
+
+def seed_keys(train_cfg: TrainConfig):
+    """(seeds, 2) the keys of seeds seed, seed + 1, ...: a run's seed s is the same whatever
+    set it is trained in."""
+    return jnp.stack([jax.random.PRNGKey(train_cfg.seed + i) for i in range(train_cfg.seeds)])
+
+
+def raise_if_nonfinite_actions(chunk: Chunk, cycle: int) -> None:
+    """Stop before a rollout with a non-finite action is stored."""
+    finite = np.asarray(chunk.finite)  # (S,)
+    if not finite.all():
+        raise FloatingPointError(
+            f"non-finite action in the rollout of cycle {cycle} (seed index "
+            f"{int(np.argmin(finite))}); its transitions were not stored")
+
+
+def raise_if_nonfinite_updates(metrics: UpdateMetrics, cycle: int) -> None:
+    """Report the first update whose losses or gradients were not finite (it was not applied)."""
+    finite = np.asarray(metrics.finite)  # (S, K)
+    if not finite.all():
+        seed, k = map(int, np.argwhere(~finite)[0])
+        values = {name: float(np.asarray(getattr(metrics, name))[seed, k])
+                  for name in ("critic_loss", "actor_loss", "temperature_loss")}
+        raise FloatingPointError(
+            f"non-finite loss or gradient at update step {int(metrics.update[seed, k])} "
+            f"(cycle {cycle}, seed index {seed}): {values}; that update was not applied")
+
+
+def reward_settings(sim_cfg: sim.SimConfig) -> dict:
+    return {"r_reach": sim_cfg.r_reach, "r_crash": sim_cfg.r_crash,
+            "progress_coef": sim_cfg.progress_coef}
+
+
+def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_metrics,
+                  wall_time) -> dict:
+    score = np.asarray(eval_metrics.score).mean(axis=1)  # (S,)
+    unshaped = np.asarray(eval_metrics.score_unshaped).mean(axis=1)
+    reaches = np.asarray(eval_metrics.reaches).mean(axis=(1, 2))  # per vehicle per episode
+    crashes = np.asarray(eval_metrics.crashes).mean(axis=(1, 2))
+    env_steps = int(np.asarray(carry.env_steps)[0])
+    stack = lambda records, name: float(np.mean([np.asarray(getattr(r, name)) for r in records]))
+    return {
+        "epoch": epoch, "cycles": epoch * train_cfg.eval_every,
+        "hf_samples": env_steps * train_cfg.num_envs, "lf_samples": 0,
+        "score_mean": float(score.mean()), "score_std": float(score.std()),
+        "score": score.tolist(), "score_unshaped": unshaped.tolist(),
+        "score_unshaped_mean": float(unshaped.mean()),
+        "reaches_per_episode": reaches.tolist(), "crashes_per_episode": crashes.tolist(),
+        "train_reward": stack(cycle_metrics, "reward"),
+        "train_reaches_per_episode": stack(cycle_metrics, "reaches"),
+        "train_crashes_per_episode": stack(cycle_metrics, "crashes"),
+        **({name: stack(update_metrics, name) for name in
+            ("critic_loss", "actor_loss", "temperature_loss", "temperature", "entropy", "q")}
+           if update_metrics else {}),
+        "updates": int(np.asarray(carry.agent.updates)[0]),
+        "wall_time_s": wall_time,
+    }
+
+
+def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
+          run_dir: Path | None = None, resume: bool = False, stop_after: int | None = None,
+          progress: bool = True, trainer: Trainer | None = None) -> dict:
+    """Train `train_cfg.seeds` seeds together; returns (results dict, final TrainCarry).
+
+    With run_dir: metrics.jsonl (one line per epoch), orbax checkpoints in checkpoints/.
+    resume continues from the latest checkpoint there to exactly the uninterrupted result;
+    stop_after ends this call after that many epochs in total (a checkpoint is saved), as a
+    job with a time limit would.
+    """
+    if train_cfg.method not in IMPLEMENTED_METHODS:
+        raise NotImplementedError(
+            f"method={train_cfg.method!r} is not implemented yet (it comes with the MFS issue); "
+            f"implemented: {IMPLEMENTED_METHODS}")
+    if resume and run_dir is None:
+        raise ValueError("resume=True needs a run directory to resume from")
+    started = time.perf_counter()
+    trainer = trainer or make_trainer(train_cfg, sim_cfg, sac_cfg)
+    store = CheckpointStore(run_dir, train_cfg.keep_checkpoints) if run_dir else None
+    meta = {"config": _config_record(train_cfg, sim_cfg, sac_cfg)}
+    carry = trainer.init(seed_keys(train_cfg))
+    history, start_epoch, wall_before = [], 0, 0.0
+    if resume and store.latest() is not None:
+        carry, saved = store.restore(carry)
+        if _dynamics(saved["config"]) != _dynamics(meta["config"]):
+            raise ValueError(f"resume=True but the run in {run_dir} was made with another "
+                             f"configuration: {saved['config']} (this one: {meta['config']})")
+        history, start_epoch = saved["history"], saved["epoch"]
+        wall_before = history[-1]["wall_time_s"] if history else 0.0
+    if run_dir:
+        _write_metrics(run_dir / "metrics.jsonl", history)
+    naive = trainer.evaluate_naive()
+    last_epoch = train_cfg.epochs if stop_after is None else min(stop_after, train_cfg.epochs)
+    bar = _progress_bar(progress, train_cfg, start_epoch)
+    eval_metrics = None
+    for epoch in range(start_epoch + 1, last_epoch + 1):
+        cycle_records, update_records = [], []
+        for cycle in range((epoch - 1) * train_cfg.eval_every, epoch * train_cfg.eval_every):
+            first_step = cycle * train_cfg.steps_per_cycle
+            carry, chunk = trainer.rollout_chunk(
+                carry, jnp.asarray(first_step < sac_cfg.warmup_steps))
+            raise_if_nonfinite_actions(chunk, cycle)
+            cycle_records.append(trainer.cycle_metrics(chunk))
+            carry = trainer.store_chunk(carry, chunk)
+            warm = first_step + train_cfg.steps_per_cycle >= sac_cfg.warmup_steps
+            if warm and train_cfg.updates_per_cycle > 0:
+                carry, update_metrics = trainer.update_k(carry)
+                raise_if_nonfinite_updates(update_metrics, cycle)
+                update_records.append(update_metrics)
+            bar.update(1)
+        eval_metrics = trainer.evaluate(carry.agent.actor_params)
+        record = _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_records,
+                               update_records, wall_before + time.perf_counter() - started)
+        history.append(record)
+        bar.set_postfix(score=f"{record['score_mean']:.1f}")
+        if run_dir:
+            _append_metrics(run_dir / "metrics.jsonl", record)
+        if store and (epoch == last_epoch or (train_cfg.checkpoint_every
+                                              and epoch % train_cfg.checkpoint_every == 0)):
+            store.save(epoch, carry, {**meta, "epoch": epoch, "history": history})
+    bar.close()
+    if store:
+        store.close()
+    if eval_metrics is None:  # resumed at the end: evaluate the restored policy again
+        eval_metrics = trainer.evaluate(carry.agent.actor_params)
+    return results(train_cfg, sim_cfg, history, eval_metrics, naive), carry
+
+
+def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],
+            final: EvalMetrics, naive: EvalMetrics) -> dict:
+    """The run's summary (results.json): scores (epochs x seeds), samples, final evaluation."""
+    score = np.asarray(final.score).mean(axis=1)  # (S,)
+    per_vehicle = lambda x: np.asarray(x).mean(axis=(0, 1))  # (n,) over seeds and episodes
+    return {
+        "method": train_cfg.method,
+        "seeds": list(range(train_cfg.seed, train_cfg.seed + train_cfg.seeds)),
+        "epochs": [h["epoch"] for h in history],
+        "final_score": float(score.mean()),
+        "final_score_std": float(score.std()),
+        "final_score_unshaped": float(np.asarray(final.score_unshaped).mean()),
+        "scores": [h["score"] for h in history],
+        "scores_unshaped": [h["score_unshaped"] for h in history],
+        "hf_samples": [h["hf_samples"] for h in history],
+        "lf_samples": [h["lf_samples"] for h in history],
+        "reaches_per_episode": float(per_vehicle(final.reaches).mean()),
+        "crashes_per_episode": float(per_vehicle(final.crashes).mean()),
+        "reaches_per_episode_by_vehicle": per_vehicle(final.reaches).tolist(),
+        "crashes_per_episode_by_vehicle": per_vehicle(final.crashes).tolist(),
+        "naive": {"score": float(np.mean(naive.score)),
+                  "score_unshaped": float(np.mean(naive.score_unshaped)),
+                  "reaches_per_episode": float(np.mean(naive.reaches)),
+                  "crashes_per_episode": float(np.mean(naive.crashes))},
+        "eval_episodes": train_cfg.eval_episodes,
+        "wall_time_s": history[-1]["wall_time_s"] if history else 0.0,
+        "reward": reward_settings(sim_cfg),
+    }
+
+
+def _config_record(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig) -> dict:
+    record = {"train": dataclasses.asdict(train_cfg), "sim": dataclasses.asdict(sim_cfg),
+              "agent": dataclasses.asdict(sac_cfg)}
+    return json.loads(json.dumps(record))  # as it reads back from a checkpoint
+
+
+def _dynamics(config: dict) -> dict:
+    """The settings a resumed run must share (how long and how often to save may change)."""
+    train = {k: v for k, v in config["train"].items()
+             if k not in ("cycles", "checkpoint_every", "keep_checkpoints")}
+    return {**config, "train": train}
+
+
+class CheckpointStore:
+    """Orbax checkpoints of the whole TrainCarry (parameters, optimisers, replay buffer, RNG,
+    counters) with the host's history as JSON, one per saved epoch."""
+
+    def __init__(self, run_dir: Path, keep: int):
+        import orbax.checkpoint as ocp
+        self._ocp = ocp
+        self._manager = ocp.CheckpointManager(
+            Path(run_dir, "checkpoints").absolute(),
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
+
+    def latest(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, epoch: int, carry: TrainCarry, meta: dict) -> None:
+        args = self._ocp.args
+        self._manager.save(epoch, args=args.Composite(state=args.StandardSave(carry),
+                                                      meta=args.JsonSave(meta)))
+
+    def restore(self, like: TrainCarry) -> tuple[TrainCarry, dict]:
+        """The latest checkpoint, laid out (shapes, dtypes, shardings) like `like`."""
+        args = self._ocp.args
+        abstract = jax.tree.map(self._ocp.utils.to_shape_dtype_struct, like)
+        out = self._manager.restore(self.latest(), args=args.Composite(
+            state=args.StandardRestore(abstract), meta=args.JsonRestore()))
+        return out.state, out.meta
+
+    def close(self) -> None:
+        self._manager.wait_until_finished()
+        self._manager.close()
+
+
+def _write_metrics(path: Path, history: list[dict]) -> None:
+    path.write_text("".join(json.dumps(record) + "\n" for record in history))
+
+
+def _append_metrics(path: Path, record: dict) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _progress_bar(enabled: bool, train_cfg: TrainConfig, start_epoch: int):
+    from tqdm.auto import tqdm
+    return tqdm(total=train_cfg.cycles, initial=start_epoch * train_cfg.eval_every,
+                unit="cycle", desc=f"{train_cfg.method} x{train_cfg.seeds}", disable=not enabled,
+                dynamic_ncols=True)
+
+
+def plot_scores(runs: list[dict], path: Path, title: str = "") -> None:
+    """Score per epoch (mean and std over seeds), with and without shaping, one line per run
+    (results dicts); the naive policy's evaluation score is drawn dashed for reference."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    for ax, key, label in ((axes[0], "scores", "score"),
+                           (axes[1], "scores_unshaped", "score without shaping")):
+        for run in runs:
+            scores = np.asarray(run[key], dtype=float)  # (epochs, seeds)
+            mean, std = scores.mean(axis=1), scores.std(axis=1)
+            line, = ax.plot(run["epochs"], mean, label=f"{run['method']} ({scores.shape[1]} "
+                            f"seed{'s' if scores.shape[1] > 1 else ''})")
+            ax.fill_between(run["epochs"], mean - std, mean + std, alpha=0.2,
+                            color=line.get_color())
+        naive = runs[0]["naive"]["score" if key == "scores" else "score_unshaped"]
+        ax.axhline(naive, color="gray", linestyle="--", label="naive policy")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(f"evaluation {label}")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
