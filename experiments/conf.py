@@ -24,7 +24,7 @@ from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig
 
-EXPERIMENTS = ("demo", "train")
+EXPERIMENTS = ("demo", "train", "dfs_table")
 TOP_LEVEL_TRAIN_FIELDS = ("method", "seed", "seeds")  # TrainConfig fields set at the top level
 
 

@@ -6,12 +6,13 @@ arrives) and, per pair of vehicles, whether those two trajectories ever overlap 
 present. One vectorised `expand` per node then answers every child by table look-up. A child
 crashes in the bare simulator iff some pair of free trajectories overlaps (the first overlap is
 the first crash), and without a crash its poses and arrivals are the free ones, so this is
-`mfsjax.sim.step` at the same fidelity (cfg.substeps sub-steps per step, the same `arc`),
+`mfsjax.sim.step` at the same fidelity (cfg.substeps sub-steps per step, events after each)
 repeated t_multi times; tests check it against np_step and the JAX step.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -32,57 +33,73 @@ class Expansion(NamedTuple):
     pair_crash: list  # [(i, j, flat)] for i < j: flat[a * A + b] = i under a meets j under b
 
 
+@functools.cache
+def arc_table(cfg: SimConfig, t_multi: int):
+    """Each action's displacement in the vehicle frame and turn after every sub-step of the
+    t_multi steps: (forward (6, S), left (6, S), turn (6, S)), S = t_multi * cfg.substeps.
+
+    Under constant controls the pose after time t is the exact arc of `mfsjax.sim.step`:
+    chord v t sinc(omega t / 2) at half the turn, so it depends on the action alone.
+    """
+    v, omega = dynamics.controls(ACTIONS, cfg, np)
+    t = cfg.dt / cfg.substeps * np.arange(1, t_multi * cfg.substeps + 1)
+    turn = omega[:, None] * t
+    chord = v[:, None] * t * np.sinc(turn / (2 * np.pi))
+    return chord * np.cos(turn / 2), chord * np.sin(turn / 2), turn
+
+
 def expand(pose, target, vehicles, queue, cfg: SimConfig, t_multi: int,
            margin: float = 0.0) -> Expansion:
     """Simulate every queued action of each vehicle in `vehicles` from `pose` (n, 3).
 
-    queue: (k, A) rows of ACTIONS per vehicle. Under constant controls the pose after time t
-    is the exact arc of `mfsjax.sim.step` (chord v t sinc(omega t / 2) at the mid heading), so
-    all t_multi * cfg.substeps sub-steps of all actions are one vectorised evaluation. margin
-    (metres) makes the search cautious: a crash counts from 2 r + margin, an arrival only
-    within reach_radius - margin, a wall margin early, so a plan survives replay in float32;
-    margin=0 is the simulator.
+    queue: (k, A) rows of ACTIONS per vehicle. All t_multi * cfg.substeps sub-steps of all
+    actions are one vectorised evaluation of `arc_table` rotated into each vehicle's frame.
+    margin (metres) makes the search cautious: a crash counts from 2 r + margin, an arrival
+    only within reach_radius - margin, a wall margin early, so a plan survives replay in
+    float32; margin=0 is the simulator.
     """
     vehicles = np.asarray(vehicles)
     queue = np.asarray(queue)
+    forward, left, turn = (table[queue] for table in arc_table(cfg, t_multi))  # (k, A, S)
     start = np.asarray(pose, dtype=np.float64)[vehicles][:, None, None, :]  # (k, 1, 1, 3)
     aim = np.asarray(target, dtype=np.float64)[vehicles][:, None, None, :]
-    v, omega = dynamics.controls(ACTIONS[queue], cfg, np)
-    v, omega = v[..., None], omega[..., None]  # (k, A, 1)
-    t = cfg.dt / cfg.substeps * np.arange(1, t_multi * cfg.substeps + 1)  # (S,)
-    turn = omega * t  # (k, A, S)
-    chord = v * t * np.sinc(turn / (2 * np.pi))
-    mid = start[..., 2] + turn / 2
-    x = start[..., 0] + chord * np.cos(mid)
-    y = start[..., 1] + chord * np.sin(mid)
+    c, s = np.cos(start[..., 2]), np.sin(start[..., 2])
+    x = start[..., 0] + forward * c - left * s
+    y = start[..., 1] + forward * s + left * c
     reach = (aim[..., 0] - x) ** 2 + (aim[..., 1] - y) ** 2 < (cfg.reach_radius - margin) ** 2
-    arrival = np.where(reach.any(-1), reach.argmax(-1), t.size - 1)  # (k, A) last sub-step
-    presence = np.arange(t.size) <= arrival[..., None]
+    size = turn.shape[-1]
+    arrived = reach.any(-1)
+    last = np.where(arrived, reach.argmax(-1), size - 1)  # (k, A) sub-step it stops at
+    presence = np.arange(size) <= last[..., None]
     wall = np.zeros(queue.shape, dtype=bool)
     if cfg.walls:
         limit = cfg.arena_half_size - cfg.vehicle_radius - margin
         wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
-    last = arrival[..., None]
-    end = np.stack([np.take_along_axis(x, last, -1)[..., 0],
-                    np.take_along_axis(y, last, -1)[..., 0],
-                    dynamics.wrap_angle(start[..., 0, 2] + omega[..., 0] * t[arrival])], axis=-1)
-    return Expansion(vehicles=vehicles, queue=queue, pose=end, arrived=reach.any(-1),
-                     wall=wall.tolist(),
-                     pair_crash=_pair_crash(np.stack([x, y], -1), presence,
-                                            (2 * cfg.vehicle_radius + margin) ** 2))
+    k, a = np.ogrid[:queue.shape[0], :queue.shape[1]]
+    end = np.stack([x[k, a, last], y[k, a, last],
+                    dynamics.wrap_angle(start[..., 0, 2] + turn[k, a, last])], axis=-1)
+    return Expansion(vehicles=vehicles, queue=queue, pose=end, arrived=arrived,
+                     wall=wall.tolist(), pair_crash=_pair_crash(
+                         x, y, presence, (2 * cfg.vehicle_radius + margin) ** 2))
 
 
-def _pair_crash(positions, presence, threshold) -> list:
-    """positions (k, A, S, 2), presence (k, A, S) -> [(i, j, flat (A*A) list)] for i < j."""
-    k, size = presence.shape[:2]
+@functools.cache
+def _pairs(k: int):
     i, j = np.triu_indices(k, 1)
-    if len(i) == 0:
+    return i, j, list(zip(i.tolist(), j.tolist()))
+
+
+def _pair_crash(x, y, presence, threshold) -> list:
+    """x, y, presence (k, A, S) -> [(i, j, flat (A*A) list)] for i < j."""
+    k, size = presence.shape[:2]
+    i, j, pairs = _pairs(k)
+    if not pairs:
         return []
-    gap = positions[i][:, :, None] - positions[j][:, None, :]  # (P, A, A, S, 2)
-    close = np.sum(gap * gap, axis=-1) < threshold
+    dx = x[i][:, :, None] - x[j][:, None, :]  # (P, A, A, S)
+    dy = y[i][:, :, None] - y[j][:, None, :]
     both = presence[i][:, :, None] & presence[j][:, None, :]
-    meets = np.any(close & both, axis=-1).reshape(len(i), size * size).tolist()
-    return list(zip(i.tolist(), j.tolist(), meets))
+    meets = np.any((dx * dx + dy * dy < threshold) & both, axis=-1)
+    return [(a, b, m) for (a, b), m in zip(pairs, meets.reshape(len(i), size * size).tolist())]
 
 
 def crashes(expansion: Expansion, positions: tuple[int, ...]) -> bool:
