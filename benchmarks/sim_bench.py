@@ -9,9 +9,10 @@ Each rollout step is naive policy -> step -> observe for every environment. JAX 
 block_until_ready. NumPy steps one environment at a time, as a plain Python simulator runs; for
 large E it times --numpy-envs of them and scales (its rate per vehicle does not depend on E).
 VMAS runs its own navigation scenario (holonomic agents, 2 physics sub-steps fixed by the
-scenario, a lidar of the same rays, range and disc radius) with a naive go-to-goal action,
-denormals flushed to zero as XLA does. Other load on the machine slows every column: the
-JSON records the load average.
+scenario, a lidar of the same rays, range and disc radius) with a naive go-to-goal action, on
+--vmas-threads torch threads (default 1: on a shared 2-core machine torch's two OpenMP
+threads were measured up to 10x slower than one, and erratic). Other load on the machine
+slows every column: the output records the load average.
 Prints tables and writes JSON (default benchmarks/results/sim_bench.json).
 """
 
@@ -78,20 +79,22 @@ def initial_states(cfg: sim.SimConfig, n_envs: int, seed: int = 0) -> sim.SimSta
 _batched_reset = jax.jit(jax.vmap(sim.reset, in_axes=(0, None)), static_argnums=1)
 
 
-def make_rollout(cfg: sim.SimConfig, steps: int) -> Callable[[sim.SimState], jax.Array]:
+def make_rollout(cfg: sim.SimConfig, steps: int) -> Callable[[sim.SimState], tuple]:
     """A jitted rollout of `steps` naive-policy steps from batched states (E, n, ...).
 
-    Returns each environment's summed reward and observation, so that nothing is left unused
-    for the compiler to drop.
+    The observation is carried from step to step, as a policy loop carries it to its next
+    action, so it is built in full every step; returns the last observations and the summed
+    rewards. (Reducing each observation to a checksum instead lets XLA fuse the laser block's
+    gather into the reduction and recompute the rays per slot: ~10x slower at 8 and 32 rays.)
     """
     def one_env(state):
         def body(carry, _):
-            state, total = carry
+            state, _, total = carry
             state, info = sim.step(state, sim.naive_policy(state, cfg), cfg)
-            total = total + jnp.sum(info.reward) + jnp.sum(sim.observe(state, cfg))
-            return (state, total), None
-        (_, total), _ = jax.lax.scan(body, (state, jnp.float32(0)), None, length=steps)
-        return total
+            return (state, sim.observe(state, cfg), total + jnp.sum(info.reward)), None
+        start = (state, sim.observe(state, cfg), jnp.float32(0))
+        (_, obs, total), _ = jax.lax.scan(body, start, None, length=steps)
+        return obs, total
     return jax.jit(jax.vmap(one_env))
 
 
@@ -159,13 +162,14 @@ def vmas_available() -> str | None:
     return None
 
 
-def vmas_seconds(n_laser: int, n_envs: int, steps: int, repeats: int,
-                 cfg: sim.SimConfig) -> float:
-    """Seconds for `steps` steps of VMAS navigation with the same agents, rays and envs."""
+def vmas_seconds(n_laser: int, n_envs: int, steps: int, repeats: int, cfg: sim.SimConfig,
+                 threads: int = 1) -> float:
+    """Seconds for `steps` steps of VMAS navigation with the same agents, rays and envs, on
+    `threads` torch CPU threads."""
     import torch
     import vmas
 
-    torch.set_flush_denormal(True)  # as XLA does on CPU; without it VMAS slows ~10x as it runs
+    torch.set_num_threads(threads)
     env = vmas.make_env("navigation", num_envs=n_envs, device="cpu", continuous_actions=True,
                         seed=0, n_agents=cfg.n_vehicles, n_lidar_rays=n_laser,
                         lidar_range=cfg.laser_range, agent_radius=cfg.vehicle_radius,
@@ -218,7 +222,7 @@ def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
     vmas_rate = (None, None)
     if args.vmas and not fidelity.is_lf:
         vmas_rate = rates(vmas_seconds(fidelity.n_laser, n_envs, args.vmas_steps, args.repeats,
-                                       cfg), n_envs, args.vmas_steps)
+                                       cfg, args.vmas_threads), n_envs, args.vmas_steps)
     return Row(fidelity.n_laser, fidelity.substeps, n_envs, args.steps, *jax_rate, *numpy_rate,
                numpy_envs, *vmas_rate)
 
@@ -345,6 +349,7 @@ def target_check(rows: list[Row]) -> dict:
 
 def run(args) -> dict:
     """The whole benchmark for parsed arguments; returns what is written as JSON."""
+    load_at_start = os.getloadavg()
     vmas_reason = vmas_available() if not args.no_vmas else "disabled by --no-vmas"
     args.vmas = vmas_reason is None
     rows = []
@@ -357,11 +362,13 @@ def run(args) -> dict:
         "meta": {"jax": jax.__version__, "backend": jax.default_backend(),
                  "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
                  "machine": platform.processor() or platform.machine(),
-                 "load_average_at_start": os.getloadavg(), "n_vehicles": N_VEHICLES, "args": {k: v for k, v in vars(args).items()},
+                 "load_average_at_start": load_at_start, "n_vehicles": N_VEHICLES,
+                 "args": vars(args),
                  "vmas": vmas_reason or _vmas_version(),
                  "method": "naive policy -> step -> observe per step; jax: warm call, median "
                            "of repeats; numpy: envs one at a time, numpy_envs_timed of E timed "
-                           "and scaled; vmas: navigation scenario on CPU, its 2 sub-steps"},
+                           "and scaled; vmas: navigation scenario on CPU, its 2 sub-steps, "
+                           f"{args.vmas_threads} torch thread(s)"},
         "throughput": [r._asdict() for r in rows],
         "cost_ratios": cost_ratios(rows),
         "fidelity_cost": [] if args.no_fidelity_cost else fidelity_cost(args),
@@ -417,6 +424,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--numpy-envs", type=int, help="envs the NumPy loop times (default 4)")
     parser.add_argument("--numpy-steps", type=int, help="steps per NumPy env (default 100)")
     parser.add_argument("--vmas-steps", type=int, help="steps per VMAS timing (default 10)")
+    parser.add_argument("--vmas-threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--episodes", type=int, help="fidelity-cost episodes (default 100)")
     parser.add_argument("--numpy-episodes", type=int,
                         help="fidelity-cost episodes the NumPy loop times (default 100)")
@@ -433,8 +441,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    for name in ("repeats", "steps", "numpy_envs", "numpy_steps", "vmas_steps", "episodes",
-                 "numpy_episodes"):
+    for name in ("repeats", "vmas_threads", "steps", "numpy_envs", "numpy_steps", "vmas_steps",
+                 "episodes", "numpy_episodes"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
     return args
