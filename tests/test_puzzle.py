@@ -341,3 +341,21 @@ def test_search_config_is_validated():
         SearchConfig(horizon=0)
     with pytest.raises(ValueError, match=r"\(3, 3\)"):
         solve(np.zeros((2, 3)), np.zeros((2, 2)), lf(3))
+
+
+def test_draw_search_shows_the_tried_children_and_the_plan():
+    from mfsjax.puzzle.draw import draw_search, plan_path
+
+    cfg = lf(2)
+    scene = sim.to_numpy(sim.head_on_scene(cfg))
+    plan = solve(scene.pose, scene.target, cfg, record=True)
+    figure = draw_search(plan, scene.pose, scene.target, cfg)
+    ax = figure.axes[0]
+    drawn = {c.get_gid(): len(c.get_segments()) for c in ax.collections}
+    moving = lambda o: sum(int(e.moving.sum()) for e in plan.trace if e.outcome == o)
+    assert drawn["search:crash"] == moving("crash") > 0 and drawn["search:open"] == moving("open")
+    assert sum(line.get_gid() == "plan" for line in ax.lines) == 2
+    path = plan_path(plan, scene.pose, scene.target, cfg)
+    assert np.all(np.linalg.norm(path[-1, :, :2] - scene.target, axis=-1) < cfg.reach_radius)
+    with pytest.raises(ValueError, match="record=True"):
+        draw_search(solve(scene.pose, scene.target, cfg), scene.pose, scene.target, cfg)

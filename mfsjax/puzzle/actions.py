@@ -107,7 +107,9 @@ class CombinedOrder(Sequence):
     def __len__(self) -> int:
         return self.size ** self.n
 
-    def __getitem__(self, i: int) -> tuple[int, ...]:
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
         if not 0 <= i < len(self):
             raise IndexError(i)
         while len(self._tuples) <= i:

@@ -64,8 +64,8 @@ class SearchConfig:
                  "horizon", self.horizon, "None or an int >= 1")
         _require(len(self.visited_grid) == 2 and all(g > 0 for g in self.visited_grid),
                  "visited_grid", self.visited_grid, "two cell sizes > 0 (metres, radians)")
-        _require(isinstance(self.margin, (int, float)) and 0 <= self.margin < 0.01, "margin",
-                 self.margin, "a number in [0, 0.01) metres")
+        _require(isinstance(self.margin, (int, float)) and 0 <= self.margin < 0.1, "margin",
+                 self.margin, "a number in [0, 0.1) metres")
 
 
 class SearchEdge(NamedTuple):
