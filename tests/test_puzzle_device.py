@@ -156,6 +156,18 @@ def test_install_merges_puzzles_and_cuts_at_the_horizon():
         install_plans(plans, [(3, (0,), long)])
 
 
+@partial(jax.jit, static_argnames=("cfg", "steps"))
+def mixed_rollout(state, plans, cfg, steps):
+    """The bare simulator under the mixed policy (plans for dep, naive for the others)."""
+    def body(carry, _):
+        state, plans = carry
+        action, _ = mixed_action(plans, sim.naive_policy(state, cfg))
+        state, info = sim.step(state, action, cfg)
+        return (state, advance(plans, info.arrived)), info
+    (_, plans), infos = jax.lax.scan(body, (state, plans), None, length=steps)
+    return plans, infos
+
+
 def test_detect_solve_and_mix_end_to_end():
     """A head-on crash is detected, its puzzle solved on LF, the environment rewound to
     t_start and rolled out with the mixed policy: the dep vehicles now arrive, no crash."""
@@ -165,13 +177,8 @@ def test_detect_solve_and_mix_end_to_end():
     assert plan.success
     plans = install_plans(init_plans(N, batch_shape=(1,)), [(0, puzzle.dep, plan.actions)])
     plans = jax.tree.map(lambda x: x[0], plans)
-    state = jax.tree.map(lambda x: x[puzzle.t_start], states)
-    arrived_all = np.zeros(N, bool)
-    for _ in range(len(plan.actions)):
-        action, _ = mixed_action(plans, sim.naive_policy(state, LF))
-        state, info = sim.step(state, action, LF)
-        assert not np.any(info.crashed)
-        arrived_all |= np.asarray(info.arrived)
-        plans = advance(plans, info.arrived)
-    assert arrived_all[list(puzzle.dep)].all()
+    start = jax.tree.map(lambda x: x[puzzle.t_start], states)
+    plans, infos = mixed_rollout(start, plans, LF, 100)
+    assert not np.any(infos.crashed)
+    assert np.asarray(infos.arrived).any(0)[list(puzzle.dep)].all()
     assert not np.asarray(following(plans)).any()
