@@ -142,8 +142,8 @@ def save_episode(states: SimState, cfg: SimConfig, path, infos: StepInfo | None 
     states = to_numpy(states)
     frames = states.pose.shape[0]
     crashed, arrived = episode_flags(infos) if infos is not None else (None, None)
-    figure = Figure(figsize=(4, 4), dpi=dpi, layout="constrained")
-    ax = figure.add_subplot()
+    figure = Figure(figsize=(4, 4.2), dpi=dpi)
+    ax = figure.add_axes((0.01, 0.01, 0.98, 0.92))  # fixed layout, no ticks: 3x faster frames
 
     def draw(t):
         ax.clear()
@@ -151,6 +151,7 @@ def save_episode(states: SimState, cfg: SimConfig, path, infos: StepInfo | None 
         draw_state(frame, cfg, ax, crashed=None if crashed is None else crashed[t],
                    arrived=None if arrived is None else arrived[t], rays=rays,
                    title=f"step {t}")
+        ax.set_axis_off()
         return []
 
     path.parent.mkdir(parents=True, exist_ok=True)
