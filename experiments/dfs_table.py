@@ -14,9 +14,10 @@ Each cell reports the rate, the mean LF steps over the solved puzzles (as the pa
 over all, and speed: the search's own wall time per puzzle, puzzles and LF steps per second.
 `lf_steps` is the paper's count (t_multi per tried child); the search evaluates them through
 one vectorised expansion per node (mfsjax.puzzle.lf), so LF steps per second is that rate.
-Variants: `paper` (the default algorithm), `code` (the authors' 3 actions per vehicle and
-dropping the undoing child), `visited` (visited-state pruning), `unbounded` (no plan horizon,
-as in the authors' code). A separate single-process timing gives ms per 2- and 3-vehicle
+Variants: `paper` (the default search: 6 actions, the 100-step plan horizon), `code` (the
+authors' 3 actions per vehicle and dropping the undoing child), `visited` (visited-state
+pruning), `unbounded` (no plan horizon, as in the authors' code); each changes only what it
+names. The budget t_max counts LF steps (the authors' code counted search iterations). A separate single-process timing gives ms per 2- and 3-vehicle
 puzzle at t_multi 2, t_max 100, the default search inside training.
 """
 
