@@ -149,14 +149,18 @@ def explore_policy(sac: SAC) -> Callable:
     return policy
 
 
-def mean_policy(sac: SAC) -> Callable:
-    """The trained policy alone, deterministic: tanh of the Gaussian mean."""
-    return lambda actor_params, obs, env_state, key: sac.act_mean(actor_params, obs)
+class EvalParams(NamedTuple):
+    actor: Any  # actor parameters
+    naive: Array  # () bool: evaluate the naive policy instead (the reference for reaches)
 
 
-def naive_env_policy(sim_cfg: sim.SimConfig) -> Callable:
-    """Every vehicle straight at its target (the reference for reaches per episode)."""
-    return lambda params, obs, env_state, key: sim.naive_policy(env_state.sim, sim_cfg)
+def eval_policy(sac: SAC, sim_cfg: sim.SimConfig) -> Callable:
+    """The trained policy alone (tanh of the Gaussian mean), or the naive policy (every vehicle
+    straight at its target) when params.naive: one compiled evaluation serves both."""
+    def policy(params: EvalParams, obs, env_state, key):
+        return jnp.where(params.naive, sim.naive_policy(env_state.sim, sim_cfg),
+                         sac.act_mean(params.actor, obs))
+    return policy
 
 
 def make_rollout(env: NavigationEnv, policy: Callable, steps: int) -> Callable:
@@ -218,8 +222,7 @@ class Trainer(NamedTuple):
     rollout_chunk: Callable  # carry, uniform (bool) -> carry, Chunk (S, T, E, ...)
     store_chunk: Callable  # carry, Chunk -> carry with the chunk's transitions in the buffer
     update_k: Callable  # carry -> carry, UpdateMetrics (S, K)
-    evaluate: Callable  # actor params (S, ...) -> EvalMetrics (S, episodes, ...)
-    evaluate_naive: Callable  # () -> EvalMetrics (episodes, ...) of the naive policy
+    evaluate: Callable  # actor params (S, ...), naive (bool) -> EvalMetrics (S, episodes, ...)
     cycle_metrics: Callable  # Chunk -> CycleMetrics (S,)
     shard: Callable  # carry -> the carry placed on the mesh
     mesh: Mesh
@@ -251,7 +254,7 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
     env = NavigationEnv(sim_cfg)
     sac = make_sac(sac_cfg, env.obs_dim, env.action_dim)
     rollout = make_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle)
-    evaluate_one = make_evaluate(env, mean_policy(sac), train_cfg.eval_episodes)
+    evaluate_one = make_evaluate(env, eval_policy(sac, sim_cfg), train_cfg.eval_episodes)
     mesh = make_mesh(train_cfg.seeds, train_cfg.num_envs, devices)
     num_envs, n = train_cfg.num_envs, sim_cfg.n_vehicles
 
@@ -301,15 +304,14 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
             return (constrain(out[0]),) + out[1:] if isinstance(out, tuple) else constrain(out)
         return jax.jit(run, donate_argnums=0)
 
-    naive = make_evaluate(env, naive_env_policy(sim_cfg), train_cfg.eval_episodes)
     return Trainer(
         sac=sac, env=env,
         init=jax.jit(lambda keys: constrain(jax.vmap(init_one)(keys))),
         rollout_chunk=seeded(rollout_one, in_axes=(0, None)),
         store_chunk=seeded(store_one),
         update_k=seeded(update_one),
-        evaluate=seeded(evaluate_one, carry_out=False),
-        evaluate_naive=jax.jit(lambda: naive(None)),
+        evaluate=seeded(lambda actor, naive: evaluate_one(EvalParams(actor, naive)),
+                        carry_out=False, in_axes=(0, None)),
         cycle_metrics=seeded(cycle_metrics_one, carry_out=False),
         shard=lambda carry: jax.device_put(carry, sharding),
         mesh=mesh)
@@ -404,7 +406,7 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
         wall_before = history[-1]["wall_time_s"] if history else 0.0
     if run_dir:
         _write_metrics(run_dir / "metrics.jsonl", history)
-    naive = trainer.evaluate_naive()
+    naive = jax.tree.map(lambda x: x[0], trainer.evaluate(carry.agent.actor_params, True))
     last_epoch = train_cfg.epochs if stop_after is None else min(stop_after, train_cfg.epochs)
     bar = _progress_bar(progress, train_cfg, start_epoch)
     eval_metrics = None
@@ -423,7 +425,7 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
                 raise_if_nonfinite_updates(update_metrics, cycle)
                 update_records.append(update_metrics)
             bar.update(1)
-        eval_metrics = trainer.evaluate(carry.agent.actor_params)
+        eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
         record = _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_records,
                                update_records, wall_before + time.perf_counter() - started)
         history.append(record)
@@ -437,8 +439,9 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     if store:
         store.close()
     if eval_metrics is None:  # resumed at the end: evaluate the restored policy again
-        eval_metrics = trainer.evaluate(carry.agent.actor_params)
-    return results(train_cfg, sim_cfg, history, eval_metrics, naive), carry
+        eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
+    summary = results(train_cfg, sim_cfg, history, eval_metrics, naive)
+    return {**summary, "mesh": dict(trainer.mesh.shape)}, carry
 
 
 def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],

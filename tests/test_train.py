@@ -1,0 +1,158 @@
+"""The trainer: learning, determinism, resume, sharding, non-finite guard, the Hydra runner."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfsjax.sac import SACConfig
+from mfsjax.sim import SimConfig
+from mfsjax.train import TrainConfig, make_trainer, train
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20)
+SAC_CFG = SACConfig(hidden=(32, 32), batch_size=32, buffer_size=1000, warmup_steps=20)
+TRAIN = TrainConfig(seeds=2, cycles=6, eval_every=2, steps_per_cycle=20, updates_per_cycle=4,
+                    eval_episodes=2, num_envs=2, checkpoint_every=1)
+OVERRIDES = [  # TRAIN, SIM and SAC_CFG as runner overrides
+    "seeds=2", "sim.n_vehicles=2", "sim.n_laser=8", "sim.substeps=2", "sim.max_steps=20", "agent.hidden=[32,32]",
+    "agent.batch_size=32", "agent.buffer_size=1000", "agent.warmup_steps=20", "train.cycles=6",
+    "train.eval_every=2", "train.steps_per_cycle=20", "train.updates_per_cycle=4",
+    "train.eval_episodes=2", "train.num_envs=2", "train.checkpoint_every=1"]
+FOUR_DEVICES = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+                "JAX_PLATFORMS": "cpu"}
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return make_trainer(TRAIN, SIM, SAC_CFG)
+
+
+@pytest.fixture(scope="module")
+def reference(trainer, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("reference")
+    results, carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False,
+                           trainer=trainer)
+    return results, carry, run_dir
+
+
+def same_tree(a, b):
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+
+
+def test_outputs_shapes_and_counts(reference):
+    results, carry, run_dir = reference
+    assert np.asarray(results["scores"]).shape == (TRAIN.epochs, TRAIN.seeds) == (3, 2)
+    assert results["hf_samples"] == [80, 160, 240]  # 2 cycles x 20 steps x 2 envs per epoch
+    assert results["lf_samples"] == [0, 0, 0] and results["method"] == "sac"
+    assert results["reward"] == {"r_reach": 10.0, "r_crash": -10.0, "progress_coef": 1.0}
+    assert len(results["reaches_per_episode_by_vehicle"]) == SIM.n_vehicles
+    lines = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [line["epoch"] for line in lines] == [1, 2, 3]
+    for key in ("hf_samples", "lf_samples", "score_mean", "score_std", "score",
+                "reaches_per_episode", "crashes_per_episode", "critic_loss", "actor_loss",
+                "temperature", "wall_time_s"):
+        assert key in lines[-1]
+    # every cycle updates (warm-up is the first cycle's 20 steps), 4 updates each
+    assert int(carry.agent.updates[0]) == TRAIN.cycles * TRAIN.updates_per_cycle
+    assert int(carry.buffer.size[0]) == TRAIN.cycles * 20 * 2 * SIM.n_vehicles
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()) == \
+        ["2", "3"]  # keep_checkpoints=2
+
+
+def test_the_same_seed_gives_the_same_run(trainer, reference):
+    results, carry, _ = reference
+    again, carry_again = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer)
+    assert again["scores"] == results["scores"]
+    same_tree(carry_again, carry)
+    other, _ = train(TRAIN.replace(seed=5), SIM, SAC_CFG, progress=False, trainer=trainer)
+    assert other["scores"] != results["scores"]
+    assert other["naive"] == results["naive"]  # the evaluation scenes ignore the training seed
+
+
+def test_resume_ends_exactly_where_the_uninterrupted_run_ends(trainer, reference, tmp_path):
+    results, carry, run_dir = reference
+    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=2, progress=False, trainer=trainer)
+    assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 2
+    resumed, carry_resumed = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True,
+                                   progress=False, trainer=trainer)
+    assert resumed["scores"] == results["scores"]
+    same_tree(carry_resumed, carry)
+    strip = lambda path: [{k: v for k, v in json.loads(line).items() if k != "wall_time_s"}
+                          for line in path.read_text().splitlines()]
+    assert strip(tmp_path / "metrics.jsonl") == strip(run_dir / "metrics.jsonl")
+
+
+def test_resume_refuses_another_configuration(trainer, reference):
+    _, _, run_dir = reference
+    with pytest.raises(ValueError, match="another configuration"):
+        train(TRAIN.replace(seed=1), SIM, SAC_CFG, run_dir=run_dir, resume=True,
+              progress=False, trainer=trainer)
+
+
+def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer):
+    def store_nan(carry, chunk):
+        transitions = chunk.transitions._replace(reward=chunk.transitions.reward * jnp.nan)
+        return trainer.store_chunk(carry, chunk._replace(transitions=transitions))
+    with pytest.raises(FloatingPointError, match=r"update step 0 \(cycle 0, seed index 0\)"):
+        train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer._replace(store_chunk=store_nan))
+
+
+def test_methods_not_yet_implemented_fail_clearly():
+    with pytest.raises(NotImplementedError, match="method='mfs' is not implemented yet"):
+        train(TRAIN.replace(method="mfs"), SIM, SAC_CFG)
+
+
+def test_sac_learns_to_drive_one_vehicle_to_its_targets():
+    """Laser off, one vehicle: the mean policy reaches at least 0.8x the naive policy's targets
+    per episode after 3000 updates. The laser block is one slot wide here: 128 constant slots
+    would bury the two target coordinates and slow the first layer's learning severalfold."""
+    sim_cfg = SimConfig(n_vehicles=1, n_laser=0, obs_laser_dim=1)
+    train_cfg = TrainConfig(cycles=60, num_envs=4, updates_per_cycle=50, eval_episodes=8,
+                            checkpoint_every=0)
+    results, _ = train(train_cfg, sim_cfg, SACConfig(), progress=False)
+    naive = results["naive"]["reaches_per_episode"]
+    assert naive > 3
+    assert results["reaches_per_episode"] >= 0.8 * naive, results["scores"]
+
+
+def run_experiment(*overrides, env=None, timeout=300):
+    return subprocess.run([sys.executable, "-m", "experiments.run", "experiment=train",
+                           *overrides], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_runner_sharded_over_seeds_and_environments_equals_one_device(reference, tmp_path):
+    """The Hydra runner end to end on four devices (2 seeds x 2 environments) gives the
+    in-process single-device run, up to float rounding (sharded sums change their order)."""
+    out = run_experiment(*OVERRIDES, f"hydra.run.dir={tmp_path}", env=FOUR_DEVICES)
+    assert out.returncode == 0, out.stderr[-3000:]
+    for name in ("config.yaml", "metrics.jsonl", "results.json", "scores.png"):
+        assert (tmp_path / name).is_file(), name
+    assert (tmp_path / "checkpoints").is_dir()
+    results = json.loads((tmp_path / "results.json").read_text())
+    expected = reference[0]
+    assert expected["mesh"] == {"seed": 1, "env": 1}
+    assert results["mesh"] == {"seed": 2, "env": 2}
+    np.testing.assert_allclose(results["scores"], expected["scores"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(results["scores_unshaped"], expected["scores_unshaped"])
+    assert results["hf_samples"] == expected["hf_samples"]
+    assert "final score" in out.stdout
+
+
+@pytest.mark.parametrize("override, message", [
+    ("method=ppo", "TrainConfig.method='ppo' is invalid: allowed one of ('sac', 'mfs', 'expert')"),
+    ("train.num_envs=0", "TrainConfig.num_envs=0 is invalid: allowed an int >= 1"),
+    ("train.cycles=many", "train.cycles"),
+])
+def test_bad_overrides_fail_at_once_naming_field_value_and_allowed(override, message, tmp_path):
+    out = run_experiment(override, f"hydra.run.dir={tmp_path}", timeout=120)
+    assert out.returncode != 0
+    assert message in out.stderr, out.stderr[-2000:]
+    assert not (tmp_path / "results.json").exists()
