@@ -64,15 +64,17 @@ class NavigationEnv:
     def step(self, key, state: EnvState, action, params: SimConfig | None = None):
         """-> obs, state, reward (n,), terminated (n,), truncated (), info.
 
-        info holds this step's per-vehicle events: "crashed", "arrived" (bool) and "shaping"
-        (the progress part of the reward); respawns and new targets are already applied.
+        info holds this step's per-vehicle events: "crashed", "arrived" (bool), "shaping"
+        (the progress part of the reward) and "pose" (n, 3), where each vehicle ended the
+        step before respawns and new targets, which `state` already has.
         """
         cfg = self._config(params)
         moved, events = sim.step(state.sim, action, cfg)
         next_sim = respawn(key, moved, events.crashed, events.arrived, cfg)
         t = state.t + 1
         obs = sim.observe(next_sim, cfg)
-        info = {"crashed": events.crashed, "arrived": events.arrived, "shaping": events.shaping}
+        info = {"crashed": events.crashed, "arrived": events.arrived, "shaping": events.shaping,
+                "pose": moved.pose}
         terminated = jnp.zeros_like(events.crashed)
         return obs, EnvState(sim=next_sim, t=t), events.reward, terminated, t >= cfg.max_steps, info
 

@@ -45,6 +45,8 @@ def test_crashed_vehicles_respawn_at_free_spots():
     _, state, reward, terminated, _, info = step(jax.random.PRNGKey(3), state,
                                                  jnp.array([[1.0, 0], [1.0, 0]]))
     assert info["crashed"].all() and (reward < 0).all() and not terminated.any()
+    crash_gap = np.linalg.norm(np.asarray(info["pose"][0, :2] - info["pose"][1, :2]))
+    assert crash_gap < 2 * ENV.cfg.vehicle_radius  # where they crashed, before the respawn
     pos = np.asarray(state.sim.pose[:, :2])
     assert np.linalg.norm(pos[0] - pos[1]) >= sim.scenes.spawn_gap(ENV.cfg)
     assert np.abs(pos).max() <= ENV.cfg.arena_half_size
