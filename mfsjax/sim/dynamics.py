@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mfsjax.sim.arrays import materialise
+from mfsjax.sim.arrays import materialise, sincos
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.state import SimState, StepInfo
 
@@ -21,7 +21,8 @@ def controls(action, cfg: SimConfig, xp=jnp):
     """Speed v and yaw rate omega of each vehicle from actions in [-1, 1]^2 (clipped)."""
     action = xp.clip(action, -1.0, 1.0)
     v = action[..., 0] * cfg.v_max
-    omega = v * xp.tan(action[..., 1] * cfg.max_steer) / cfg.wheelbase
+    sin_phi, cos_phi = sincos(action[..., 1] * cfg.max_steer, xp)
+    omega = v * sin_phi / (cos_phi * cfg.wheelbase)
     return v, omega
 
 
@@ -45,8 +46,7 @@ def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, Ste
     x, y, theta = state.pose[..., 0], state.pose[..., 1], state.pose[..., 2]
     tx, ty = state.target[..., 0], state.target[..., 1]
     half, v = materialise((omega * h / 2, v), xp)
-    sin_half, cos_half, cos_t, sin_t = materialise(
-        (xp.sin(half), xp.cos(half), xp.cos(theta), xp.sin(theta)), xp)
+    (sin_half, cos_half), (sin_t, cos_t) = materialise((sincos(half, xp), sincos(theta, xp)), xp)
     small = xp.abs(half) < 1e-6
     chord = v * h * xp.where(small, 1.0, sin_half / xp.where(small, 1.0, half))
     cos_turn, sin_turn = 1 - 2 * sin_half ** 2, 2 * sin_half * cos_half

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from mfsjax.sim.arrays import materialise
+from mfsjax.sim.arrays import materialise, sincos
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.policy import target_in_vehicle_frame
 from mfsjax.sim.state import SimState
@@ -58,7 +58,7 @@ def ray_directions(theta, n_laser: int, xp=jnp):
     """Unit vectors (..., n, n_laser) x and y of every ray: the constant table rotated by theta."""
     base = ray_angles(n_laser)
     cos_b, sin_b = np.cos(base).astype(np.float32), np.sin(base).astype(np.float32)
-    cos_t, sin_t = xp.cos(theta)[..., None], xp.sin(theta)[..., None]
+    sin_t, cos_t = (u[..., None] for u in sincos(theta, xp))
     return cos_t * cos_b - sin_t * sin_b, sin_t * cos_b + cos_t * sin_b
 
 
@@ -80,6 +80,19 @@ def laser_block_index(cfg: SimConfig) -> np.ndarray:
     return (np.arange(cfg.obs_laser_dim) * cfg.n_laser) // cfg.obs_laser_dim
 
 
+def _fill_block(ranges, cfg: SimConfig):
+    """(..., n, obs_laser_dim) from (..., n, n_laser): slot k holds ray laser_block_index[k].
+
+    A product with a constant 0/1 matrix, exact for finite ranges: XLA's CPU gather and
+    broadcast-reshape variants cost twice as much here.
+    """
+    if cfg.n_laser == cfg.obs_laser_dim:
+        return ranges
+    select = np.zeros((cfg.n_laser, cfg.obs_laser_dim), np.float32)
+    select[laser_block_index(cfg), np.arange(cfg.obs_laser_dim)] = 1.0
+    return ranges @ select.astype(ranges.dtype)
+
+
 def observe(state: SimState, cfg: SimConfig, xp=jnp):
     """(..., n, 2 + obs_laser_dim) per-vehicle observation, about [-1, 1].
 
@@ -91,8 +104,5 @@ def observe(state: SimState, cfg: SimConfig, xp=jnp):
     if cfg.n_laser == 0:
         block = xp.ones(local.shape[:-1] + (cfg.obs_laser_dim,), dtype=local.dtype)
     else:
-        ranges = lidar(state, cfg, xp)
-        if cfg.n_laser != cfg.obs_laser_dim:
-            ranges = ranges[..., laser_block_index(cfg)]
-        block = ranges / cfg.laser_range
+        block = _fill_block(lidar(state, cfg, xp), cfg) / cfg.laser_range
     return xp.concatenate([local, block.astype(local.dtype)], axis=-1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from mfsjax.sim.arrays import sincos
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.state import SimState
 
@@ -11,7 +12,7 @@ from mfsjax.sim.state import SimState
 def target_in_vehicle_frame(state: SimState, xp=jnp):
     """(..., n, 2) each target relative to its vehicle, x ahead and y to the left."""
     delta = state.target - state.pose[..., :2]
-    cos_t, sin_t = xp.cos(state.pose[..., 2]), xp.sin(state.pose[..., 2])
+    sin_t, cos_t = sincos(state.pose[..., 2], xp)
     return xp.stack([cos_t * delta[..., 0] + sin_t * delta[..., 1],
                      -sin_t * delta[..., 0] + cos_t * delta[..., 1]], axis=-1)
 
