@@ -7,6 +7,7 @@ with the same `hydra.run.dir=` continues an interrupted run.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +24,7 @@ class Config(ExperimentConfig):
 
 
 def run(cfg, run_dir: Path) -> dict:
+    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax's INFO lines, one per save
     sim_cfg = to_dataclass(SimConfig, cfg.sim)
     sac_cfg = to_dataclass(SACConfig, cfg.agent)
     train_cfg = train_config(cfg)

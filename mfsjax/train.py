@@ -59,7 +59,7 @@ class TrainConfig:
     eval_episodes: int = 10  # evaluation scenes, each one episode of max_steps
     num_envs: int = 1  # E environments rolled out together
     checkpoint_every: int = 10  # epochs between checkpoints (0: none); the last is always saved
-    keep_checkpoints: int = 2
+    keep_checkpoints: int = 1  # the latest is all resume needs; the buffer is ~105 MB a seed
 
     def __post_init__(self) -> None:
         _require(self.method in METHODS, "method", self.method, f"one of {METHODS}")
@@ -377,7 +377,7 @@ def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_m
 
 def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
           run_dir: Path | None = None, resume: bool = False, stop_after: int | None = None,
-          progress: bool = True, trainer: Trainer | None = None) -> dict:
+          progress: bool = True, trainer: Trainer | None = None) -> tuple[dict, TrainCarry]:
     """Train `train_cfg.seeds` seeds together; returns (results dict, final TrainCarry).
 
     With run_dir: metrics.jsonl (one line per epoch), orbax checkpoints in checkpoints/.

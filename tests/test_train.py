@@ -21,8 +21,8 @@ SAC_CFG = SACConfig(hidden=(32, 32), batch_size=32, buffer_size=1000, warmup_ste
 TRAIN = TrainConfig(seeds=2, cycles=6, eval_every=2, steps_per_cycle=20, updates_per_cycle=4,
                     eval_episodes=2, num_envs=2, checkpoint_every=1)
 OVERRIDES = [  # TRAIN, SIM and SAC_CFG as runner overrides
-    "seeds=2", "sim.n_vehicles=2", "sim.n_laser=8", "sim.substeps=2", "sim.max_steps=20", "agent.hidden=[32,32]",
-    "agent.batch_size=32", "agent.buffer_size=1000", "agent.warmup_steps=20", "train.cycles=6",
+    "seeds=2", "sim.n_vehicles=2", "sim.n_laser=8", "sim.substeps=2", "sim.max_steps=20",
+    "agent.hidden=[32,32]", "agent.batch_size=32", "agent.buffer_size=1000", "agent.warmup_steps=20", "train.cycles=6",
     "train.eval_every=2", "train.steps_per_cycle=20", "train.updates_per_cycle=4",
     "train.eval_episodes=2", "train.num_envs=2", "train.checkpoint_every=1"]
 FOUR_DEVICES = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
@@ -63,7 +63,7 @@ def test_outputs_shapes_and_counts(reference):
     assert int(carry.agent.updates[0]) == TRAIN.cycles * TRAIN.updates_per_cycle
     assert int(carry.buffer.size[0]) == TRAIN.cycles * 20 * 2 * SIM.n_vehicles
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()) == \
-        ["2", "3"]  # keep_checkpoints=2
+        ["3"]  # keep_checkpoints=1
 
 
 def test_the_same_seed_gives_the_same_run(trainer, reference):

@@ -34,7 +34,7 @@ class MLP(nn.Module):
 
 
 class Actor(nn.Module):
-    """(..., obs_dim) -> mean (..., action_dim), log_std (..., action_dim) of the pre-tanh action."""
+    """(..., obs_dim) -> mean, log_std (..., action_dim) of the pre-tanh Gaussian."""
 
     hidden: tuple[int, ...]
     layer_norm: bool
