@@ -46,7 +46,7 @@ def run(cfg, run_dir: Path) -> dict:
     }
     if cfg.experiment.gif:
         from mfsjax.sim.render import save_gif
-        save_gif(states, sim_cfg, run_dir / "episode.gif")
+        save_gif(states, sim_cfg, run_dir / "episode.gif", infos=infos)
         results["gif"] = str(run_dir / "episode.gif")
     print("naive policy: {arrivals} arrivals, {crashes} crashes of {vehicles} vehicles in "
           "{steps} steps, {vehicle_steps_per_s:.0f} vehicle-steps/s".format(**results))
