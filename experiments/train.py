@@ -1,8 +1,10 @@
 """Train SAC on the HF simulator with the paper's protocol (SPEC §7): curves, checkpoints.
 
-`python -m experiments.run experiment=train [method=sac] [seeds=N] [train.cycles=...]` leaves
-metrics.jsonl, results.json, scores.png and checkpoints/ in the run directory; `resume=true`
-with the same `hydra.run.dir=` continues an interrupted run.
+`python -m experiments.run experiment=train [method=sac|mfs|expert] [seeds=N] [train.cycles=...]
+[mfs.t_max=...]` leaves metrics.jsonl, results.json, scores.png, checkpoints/ and the final
+actors (actor.msgpack: the best seed's) in the run directory; `resume=true` with the same
+`hydra.run.dir=` continues an interrupted run. `method=expert mfs.expert_path=<a previous run
+dir>/actor.msgpack` is the paper's well-trained expert policy method.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiments.conf import ExperimentConfig, to_dataclass, train_config
+from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import check_compatible, plot_scores, train
@@ -28,8 +31,10 @@ def run(cfg, run_dir: Path) -> dict:
     sim_cfg = to_dataclass(SimConfig, cfg.sim)
     sac_cfg = to_dataclass(SACConfig, cfg.agent)
     train_cfg = train_config(cfg)
-    check_compatible(train_cfg, sim_cfg, sac_cfg)
-    results, _ = train(train_cfg, sim_cfg, sac_cfg, run_dir=run_dir, resume=cfg.resume)
+    mfs_cfg = to_dataclass(MFSConfig, cfg.mfs)
+    check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
+    results, _ = train(train_cfg, sim_cfg, sac_cfg, run_dir=run_dir, resume=cfg.resume,
+                       mfs_cfg=mfs_cfg)
     if cfg.experiment.plot:
         plot_scores([results], run_dir / "scores.png",
                     title=f"{train_cfg.method}, {sim_cfg.n_vehicles} vehicles, "
@@ -41,11 +46,14 @@ def run(cfg, run_dir: Path) -> dict:
 
 def summary(results: dict) -> str:
     """A short table: score per epoch (mean over seeds) and the final evaluation."""
-    lines = [f"{'epoch':>5} {'hf_samples':>10} {'score':>8} {'unshaped':>8}"]
-    for epoch, hf, score, unshaped in zip(results["epochs"], results["hf_samples"],
-                                          results["scores"], results["scores_unshaped"]):
-        lines.append(f"{epoch:>5} {hf:>10} {sum(score) / len(score):>8.1f} "
-                     f"{sum(unshaped) / len(unshaped):>8.1f}")
+    lines = [f"{'epoch':>5} {'hf_samples':>10} {'lf_samples':>10} {'solved/found':>13} "
+             f"{'score':>8} {'unshaped':>8}"]
+    for epoch, hf, lf, solved, found, score, unshaped in zip(
+            results["epochs"], results["hf_samples"], results["lf_samples"],
+            results["puzzles_solved"], results["puzzles_found"], results["scores"],
+            results["scores_unshaped"]):
+        lines.append(f"{epoch:>5} {hf:>10.0f} {lf:>10.0f} {f'{solved:g}/{found:g}':>13} "
+                     f"{sum(score) / len(score):>8.1f} {sum(unshaped) / len(unshaped):>8.1f}")
     naive = results["naive"]
     lines.append(
         f"final score {results['final_score']:.1f} +- {results['final_score_std']:.1f} "

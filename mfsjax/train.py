@@ -1,4 +1,5 @@
-"""The training loop of the paper's protocol (Algorithm 1 without the search, SPEC §7).
+"""The training loop of the paper's protocol (Algorithm 1, SPEC §7) for the methods sac, mfs and
+expert; the MFS rollout (mixed policy, puzzles, rewinds, search) is `mfsjax.mfs`.
 
 A cycle rolls out `steps_per_cycle` HF transitions in each of E environments, stores every
 vehicle's transition in the replay buffer and runs `updates_per_cycle` SAC updates; an epoch is
@@ -8,8 +9,9 @@ vmapped over a leading seed axis, and seeds and environments are sharded over th
 
 The pieces are pure jitted functions of a `TrainCarry` (`rollout_chunk`, `store_chunk`,
 `update_k`, `evaluate`) and `train` is the thin host loop between them (evaluation, metrics,
-checkpoints, progress), so the MFS method can add its mixed policy, puzzle detector and rewinds
-between the pieces. The acting policy is any `policy(params, obs, env_state, key) -> action`.
+checkpoints, progress); methods mfs and expert replace `rollout_chunk` by the chunked MFS
+rollout of `mfsjax.mfs`, the rest is shared. The acting policy is any
+`policy(params, obs, env_state, key) -> action`.
 """
 
 from __future__ import annotations
@@ -35,8 +37,10 @@ from mfsjax.sac import (SAC, AgentState, ReplayBuffer, SACConfig, Transition, Up
 
 Array = Any
 METHODS = ("sac", "mfs", "expert")
-IMPLEMENTED_METHODS = ("sac",)
 EVAL_SEED = 7919  # the evaluation scenes: the same for every epoch, method and training seed
+COUNTS = ("hf_samples", "lf_samples", "puzzles_found", "puzzles_solved", "rewinds",
+          "plan_transitions", "data_cost_us", "data_cost_hf_ratio36", "lf_cost_share",
+          "lf_cost_share_ratio36")  # per epoch in results.json (cumulative, mean over seeds)
 
 
 def _require(ok: bool, field: str, value, allowed: str) -> None:
@@ -49,7 +53,7 @@ class TrainConfig:
     """The protocol (paper V.D: 1000 cycles of 100 HF transitions and 20 updates, evaluated
     every 10 cycles) and how a run is laid out: seeds, environments, checkpoints."""
 
-    method: str = "sac"  # one of METHODS; only "sac" is implemented so far
+    method: str = "sac"  # one of METHODS; mfs and expert take their settings from MFSConfig
     seed: int = 0  # the seeds trained together are seed, seed + 1, ..., seed + seeds - 1
     seeds: int = 1
     cycles: int = 1000
@@ -84,13 +88,20 @@ class TrainConfig:
         return dataclasses.replace(self, **changes)
 
 
-def check_compatible(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig):
-    """Settings that are valid alone but not together."""
+def check_compatible(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
+                     mfs_cfg=None):
+    """Settings that are valid alone but not together (mfs_cfg: an MFSConfig, for mfs and
+    expert; None is the default one)."""
     rows = train_cfg.steps_per_cycle * train_cfg.num_envs * sim_cfg.n_vehicles
     if sac_cfg.buffer_size < rows:
         raise ValueError(
             f"SACConfig.buffer_size={sac_cfg.buffer_size} is invalid: allowed >= the rows one "
             f"cycle stores (steps_per_cycle * num_envs * n_vehicles = {rows})")
+    if train_cfg.method != "sac":
+        from mfsjax import mfs  # mfs builds on this module
+        mfs.check_mfs(train_cfg.method, mfs_cfg or mfs.MFSConfig(), train_cfg.steps_per_cycle,
+                      sim_cfg.max_steps, sac_cfg.buffer_size, train_cfg.num_envs,
+                      sim_cfg.n_vehicles)
 
 
 @struct.dataclass
@@ -226,6 +237,7 @@ class Trainer(NamedTuple):
     cycle_metrics: Callable  # Chunk -> CycleMetrics (S,)
     shard: Callable  # carry -> the carry placed on the mesh
     mesh: Mesh
+    mfs: Any = None  # mfsjax.mfs.MFS: the MFS rollout (methods mfs and expert), else None
 
 
 def make_mesh(seeds: int, num_envs: int, devices=None) -> Mesh:
@@ -249,8 +261,9 @@ def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
 
 
 def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
-                 devices=None) -> Trainer:
-    check_compatible(train_cfg, sim_cfg, sac_cfg)
+                 devices=None, mfs_cfg=None) -> Trainer:
+    """mfs_cfg: the MFSConfig of methods mfs and expert (None: the default one)."""
+    check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
     env = NavigationEnv(sim_cfg)
     sac = make_sac(sac_cfg, env.obs_dim, env.action_dim)
     rollout = make_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle)
@@ -314,7 +327,15 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
                         carry_out=False, in_axes=(0, None)),
         cycle_metrics=seeded(cycle_metrics_one, carry_out=False),
         shard=lambda carry: jax.device_put(carry, sharding),
-        mesh=mesh)
+        mesh=mesh, mfs=_make_mfs(train_cfg, env, sac, mfs_cfg))
+
+
+def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC, mfs_cfg):
+    if train_cfg.method == "sac":
+        return None
+    from mfsjax import mfs  # mfs builds on this module
+    return mfs.make_mfs(env, explore_policy(sac), mfs_cfg or mfs.MFSConfig(),
+                        train_cfg.num_envs, sac, expert=train_cfg.method == "expert")
 
 
 def seed_keys(train_cfg: TrainConfig):
@@ -350,7 +371,8 @@ def reward_settings(sim_cfg: sim.SimConfig) -> dict:
 
 
 def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_metrics,
-                  wall_time) -> dict:
+                  wall_time, counts: dict) -> dict:
+    """One metrics.jsonl line; counts: the cumulative samples, puzzles and data cost."""
     score = np.asarray(eval_metrics.score).mean(axis=1)  # (S,)
     unshaped = np.asarray(eval_metrics.score_unshaped).mean(axis=1)
     reaches = np.asarray(eval_metrics.reaches).mean(axis=(1, 2))  # per vehicle per episode
@@ -359,7 +381,7 @@ def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_m
     stack = lambda records, name: float(np.mean([np.asarray(getattr(r, name)) for r in records]))
     return {
         "epoch": epoch, "cycles": epoch * train_cfg.eval_every,
-        "hf_samples": env_steps * train_cfg.num_envs, "lf_samples": 0,
+        "stored_samples": env_steps * train_cfg.num_envs, **counts,
         "score_mean": float(score.mean()), "score_std": float(score.std()),
         "score": score.tolist(), "score_unshaped": unshaped.tolist(),
         "score_unshaped_mean": float(unshaped.mean()),
@@ -377,26 +399,36 @@ def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_m
 
 def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
           run_dir: Path | None = None, resume: bool = False, stop_after: int | None = None,
-          progress: bool = True, trainer: Trainer | None = None) -> tuple[dict, TrainCarry]:
+          progress: bool = True, trainer: Trainer | None = None,
+          mfs_cfg=None) -> tuple[dict, TrainCarry]:
     """Train `train_cfg.seeds` seeds together; returns (results dict, final TrainCarry).
 
-    With run_dir: metrics.jsonl (one line per epoch), orbax checkpoints in checkpoints/.
-    resume continues from the latest checkpoint there to exactly the uninterrupted result;
-    stop_after ends this call after that many epochs in total (a checkpoint is saved), as a
-    job with a time limit would.
+    With run_dir: metrics.jsonl (one line per epoch), orbax checkpoints in checkpoints/, and
+    each seed's final actor in actor_seed<seed>.msgpack, the best seed's (by final score) also
+    in actor.msgpack, the file method=expert loads as its expert. resume continues from the
+    latest checkpoint there to exactly the uninterrupted result; stop_after ends this call
+    after that many epochs in total (a checkpoint is saved), as a job with a time limit would.
+    mfs_cfg: the `mfsjax.mfs.MFSConfig` of methods mfs and expert (None: the default one).
     """
-    if train_cfg.method not in IMPLEMENTED_METHODS:
-        raise NotImplementedError(
-            f"method={train_cfg.method!r} is not implemented yet (it comes with the MFS issue); "
-            f"implemented: {IMPLEMENTED_METHODS}")
+    from mfsjax import mfs  # mfs builds on this module's pieces
+    mfs_cfg = mfs.MFSConfig() if mfs_cfg is None else mfs_cfg
+    check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
     if resume and run_dir is None:
         raise ValueError("resume=True needs a run directory to resume from")
     started = time.perf_counter()
-    trainer = trainer or make_trainer(train_cfg, sim_cfg, sac_cfg)
+    trainer = trainer or make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
+    if trainer.mfs is not None and trainer.mfs.mfs_cfg != mfs_cfg:
+        raise ValueError(f"mfs_cfg={mfs_cfg} differs from the trainer's {trainer.mfs.mfs_cfg}")
+    expert = (mfs.load_expert(mfs_cfg.expert_path,
+                              trainer.sac.networks.actor_init(jax.random.PRNGKey(0)))
+              if train_cfg.method == "expert" else None)
+    solver = mfs.Solver(sim_cfg, mfs_cfg) if train_cfg.method == "mfs" else None
+    costs = mfs.sample_costs(sim_cfg)
     store = CheckpointStore(run_dir, train_cfg.keep_checkpoints) if run_dir else None
-    meta = {"config": _config_record(train_cfg, sim_cfg, sac_cfg)}
+    meta = {"config": _config_record(train_cfg, sim_cfg, sac_cfg, mfs_cfg)}
     carry = trainer.init(seed_keys(train_cfg))
     history, start_epoch, wall_before = [], 0, 0.0
+    tally = mfs.Tally.zeros(train_cfg.seeds)
     if resume and store.latest() is not None:
         carry, saved = store.restore(carry)
         if _dynamics(saved["config"]) != _dynamics(meta["config"]):
@@ -404,44 +436,80 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
                              f"configuration: {saved['config']} (this one: {meta['config']})")
         history, start_epoch = saved["history"], saved["epoch"]
         wall_before = history[-1]["wall_time_s"] if history else 0.0
+        tally = mfs.Tally.from_record(history[-1]) if history else tally
     if run_dir:
         _write_metrics(run_dir / "metrics.jsonl", history)
     naive = jax.tree.map(lambda x: x[0], trainer.evaluate(carry.agent.actor_params, True))
     last_epoch = train_cfg.epochs if stop_after is None else min(stop_after, train_cfg.epochs)
     bar = _progress_bar(progress, train_cfg, start_epoch)
     eval_metrics = None
-    for epoch in range(start_epoch + 1, last_epoch + 1):
-        cycle_records, update_records = [], []
-        for cycle in range((epoch - 1) * train_cfg.eval_every, epoch * train_cfg.eval_every):
-            first_step = cycle * train_cfg.steps_per_cycle
-            carry, chunk = trainer.rollout_chunk(
-                carry, jnp.asarray(first_step < sac_cfg.warmup_steps))
-            raise_if_nonfinite_actions(chunk, cycle)
-            cycle_records.append(trainer.cycle_metrics(chunk))
-            carry = trainer.store_chunk(carry, chunk)
-            warm = first_step + train_cfg.steps_per_cycle >= sac_cfg.warmup_steps
-            if warm and train_cfg.updates_per_cycle > 0:
-                carry, update_metrics = trainer.update_k(carry)
-                raise_if_nonfinite_updates(update_metrics, cycle)
-                update_records.append(update_metrics)
-            bar.update(1)
-        eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
-        record = _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_records,
-                               update_records, wall_before + time.perf_counter() - started)
-        history.append(record)
-        bar.set_postfix(score=f"{record['score_mean']:.1f}")
-        if run_dir:
-            _append_metrics(run_dir / "metrics.jsonl", record)
-        if store and (epoch == last_epoch or (train_cfg.checkpoint_every
-                                              and epoch % train_cfg.checkpoint_every == 0)):
-            store.save(epoch, carry, {**meta, "epoch": epoch, "history": history})
-    bar.close()
-    if store:
-        store.close()
+    try:
+        for epoch in range(start_epoch + 1, last_epoch + 1):
+            cycle_records, update_records = [], []
+            if trainer.mfs is not None:
+                carry, explore_state = trainer.mfs.init(carry)
+            for cycle in range((epoch - 1) * train_cfg.eval_every, epoch * train_cfg.eval_every):
+                first_step = cycle * train_cfg.steps_per_cycle
+                uniform = jnp.asarray(first_step < sac_cfg.warmup_steps)
+                if trainer.mfs is None:
+                    carry, chunk = trainer.rollout_chunk(carry, uniform)
+                    tally = tally.add(hf_samples=train_cfg.steps_per_cycle * train_cfg.num_envs)
+                else:
+                    in_epoch = cycle % train_cfg.eval_every
+                    run_ahead = mfs_cfg.run_ahead and in_epoch < train_cfg.eval_every - 1
+                    carry, explore_state, chunk, tally = mfs.run_cycle(
+                        trainer.mfs, solver, carry, explore_state, in_epoch, run_ahead, uniform,
+                        expert, tally)
+                raise_if_nonfinite_actions(chunk, cycle)
+                cycle_records.append(trainer.cycle_metrics(chunk))
+                carry = trainer.store_chunk(carry, chunk)
+                warm = first_step + train_cfg.steps_per_cycle >= sac_cfg.warmup_steps
+                if warm and train_cfg.updates_per_cycle > 0:
+                    carry, update_metrics = trainer.update_k(carry)
+                    raise_if_nonfinite_updates(update_metrics, cycle)
+                    update_records.append(update_metrics)
+                bar.update(1)
+            eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
+            record = _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_records,
+                                   update_records, wall_before + time.perf_counter() - started,
+                                   mfs.cost_record(tally, costs))
+            history.append(record)
+            bar.set_postfix(score=f"{record['score_mean']:.1f}", **(
+                {"solved": f"{record['puzzles_solved']}/{record['puzzles_found']}"}
+                if train_cfg.method == "mfs" else {}))
+            if run_dir:
+                _append_metrics(run_dir / "metrics.jsonl", record)
+            if store and (epoch == last_epoch or (train_cfg.checkpoint_every
+                                                  and epoch % train_cfg.checkpoint_every == 0)):
+                store.save(epoch, carry, {**meta, "epoch": epoch, "history": history})
+    finally:
+        bar.close()
+        if solver:
+            solver.close()
+        if store:
+            store.close()
     if eval_metrics is None:  # resumed at the end: evaluate the restored policy again
         eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
-    summary = results(train_cfg, sim_cfg, history, eval_metrics, naive)
-    return {**summary, "mesh": dict(trainer.mesh.shape)}, carry
+    summary = {**results(train_cfg, sim_cfg, history, eval_metrics, naive), "costs": costs,
+               "mesh": dict(trainer.mesh.shape)}
+    if run_dir:
+        summary["actor"] = _save_actors(run_dir, train_cfg, carry, eval_metrics)
+    return summary, carry
+
+
+def _save_actors(run_dir: Path, train_cfg: TrainConfig, carry: TrainCarry,
+                 final: EvalMetrics) -> dict:
+    """Each seed's final actor parameters, and the best seed's as actor.msgpack (flax msgpack)."""
+    from flax import serialization
+    score = np.asarray(final.score).mean(axis=1)  # (S,)
+    params = jax.device_get(carry.agent.actor_params)
+    one = lambda i: serialization.to_bytes(jax.tree.map(lambda x: x[i], params))
+    for i in range(train_cfg.seeds):
+        Path(run_dir, f"actor_seed{train_cfg.seed + i}.msgpack").write_bytes(one(i))
+    best = int(np.argmax(score))
+    Path(run_dir, "actor.msgpack").write_bytes(one(best))
+    return {"path": str(Path(run_dir, "actor.msgpack")), "seed": train_cfg.seed + best,
+            "final_score": float(score[best])}
 
 
 def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],
@@ -458,8 +526,9 @@ def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],
         "final_score_unshaped": float(np.asarray(final.score_unshaped).mean()),
         "scores": [h["score"] for h in history],
         "scores_unshaped": [h["score_unshaped"] for h in history],
-        "hf_samples": [h["hf_samples"] for h in history],
-        "lf_samples": [h["lf_samples"] for h in history],
+        **{name: [h[name] for h in history] for name in COUNTS},
+        **{f"final_{name}_per_seed": history[-1][f"{name}_per_seed"] if history else []
+           for name in ("hf_samples", "lf_samples", "puzzles_found", "puzzles_solved")},
         "reaches_per_episode": float(per_vehicle(final.reaches).mean()),
         "crashes_per_episode": float(per_vehicle(final.crashes).mean()),
         "reaches_per_episode_by_vehicle": per_vehicle(final.reaches).tolist(),
@@ -474,9 +543,12 @@ def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],
     }
 
 
-def _config_record(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig) -> dict:
+def _config_record(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
+                   mfs_cfg) -> dict:
     record = {"train": dataclasses.asdict(train_cfg), "sim": dataclasses.asdict(sim_cfg),
               "agent": dataclasses.asdict(sac_cfg)}
+    if train_cfg.method != "sac":
+        record["mfs"] = dataclasses.asdict(mfs_cfg)
     return json.loads(json.dumps(record))  # as it reads back from a checkpoint
 
 
@@ -484,7 +556,9 @@ def _dynamics(config: dict) -> dict:
     """The settings a resumed run must share (how long and how often to save may change)."""
     train = {k: v for k, v in config["train"].items()
              if k not in ("cycles", "checkpoint_every", "keep_checkpoints")}
-    return {**config, "train": train}
+    speed = ("workers", "parallel_min")  # how the searches run, not what they find
+    mfs = {k: v for k, v in config.get("mfs", {}).items() if k not in speed}
+    return {**config, "train": train, **({"mfs": mfs} if "mfs" in config else {})}
 
 
 class CheckpointStore:

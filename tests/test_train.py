@@ -104,11 +104,6 @@ def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer):
         train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer._replace(store_chunk=store_nan))
 
 
-def test_methods_not_yet_implemented_fail_clearly():
-    with pytest.raises(NotImplementedError, match="method='mfs' is not implemented yet"):
-        train(TRAIN.replace(method="mfs"), SIM, SAC_CFG)
-
-
 def test_sac_learns_to_drive_one_vehicle_to_its_targets():
     """Laser off, one vehicle: the mean policy reaches at least 0.8x the naive policy's targets
     per episode after 3000 updates. The laser block is one slot wide here: 128 constant slots

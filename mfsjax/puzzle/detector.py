@@ -95,13 +95,15 @@ def _slot(history: History, x, t):
     return jnp.take_along_axis(x, index, axis=batch).squeeze(batch)
 
 
-def detect(history: History, crashed, crash_pose, cfg: SimConfig) -> PuzzleFlags:
+def detect(history: History, crashed, crash_pose, cfg: SimConfig, floor=0) -> PuzzleFlags:
     """The puzzles of the step from the newest stored state S_t.
 
     crashed (..., n) bool: vehicles that crashed in that step; crash_pose (..., n, 3): where
     they stopped, the bare simulator's pose after the step (before any respawn). Crashed
     vehicles closer than 2 r there are linked; each connected component is one puzzle's dep
-    set (a vehicle that hit a wall alone is a puzzle of one).
+    set (a vehicle that hit a wall alone is a puzzle of one). floor (...,) int: the earliest
+    episode step whose stored state is current (after a rewind to t_start, the slots of the
+    steps before it hold the abandoned branch), so t_start = max(t - T_H, floor).
     """
     crashed = jnp.asarray(crashed, dtype=bool)
     xy = jnp.asarray(crash_pose)[..., :2]
@@ -113,7 +115,7 @@ def detect(history: History, crashed, crash_pose, cfg: SimConfig) -> PuzzleFlags
     for _ in range(max(1, (n - 1).bit_length())):
         link = link | jnp.any(link[..., :, :, None] & link[..., None, :, :], axis=-2)
     component = jnp.where(crashed, jnp.argmax(link, axis=-1), -1).astype(jnp.int32)
-    t_start = jnp.maximum(history.t - history.t_h, 0).astype(jnp.int32)
+    t_start = jnp.maximum(history.t - history.t_h, jnp.maximum(floor, 0)).astype(jnp.int32)
     return PuzzleFlags(found=jnp.any(crashed, axis=-1), component=component, t_start=t_start,
                        t=history.t, pose=_slot(history, history.states.pose, t_start),
                        target=_slot(history, history.states.target, t_start))

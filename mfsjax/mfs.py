@@ -1,0 +1,608 @@
+"""MFS-MARL's exploration (paper Algorithm 1, SPEC §7): HF rollouts under the mixed policy,
+puzzles detected, environments rewound to t_start, puzzles solved by the DFS on LF on the host,
+plans installed, rollouts continued; and the `expert` method, where a saved trained policy
+replaces the DFS for the dep vehicles.
+
+The device rolls out in chunks of at most `chunk_steps` HF steps (one compiled
+`lax.while_loop` over E environments, seeds vmapped). An environment whose crash starts a
+search pauses there; between chunks the host fetches the pause flags (and, only when some are
+set, the paused environments' puzzles), solves the puzzles (in a process pool when a chunk has
+many), and one compiled `resolve` rewinds the environments whose search succeeded and installs
+their plans; the others carry on from the crash, which stands. Nothing recompiles between
+chunks.
+
+Each environment writes its transitions into an episode buffer at its own episode step t, so a
+rewind to t_start re-simulates and overwrites slots t_start.. : Algorithm 1's drop of the
+transitions after t_start comes for free (`keep_crash_transitions` stores the dropped ones in
+the replay buffer at the rewind instead). A cycle is one episode of every environment
+(steps_per_cycle = max_steps) and stores exactly steps_per_cycle transitions per environment
+when all have finished it. An environment done early runs ahead into its next episode (the
+buffer holds two episodes), so at large E a cycle lasts about as long as the average
+environment needs rather than the slowest; the last cycle of an epoch drains (no running
+ahead), so the checkpoint after it holds no half-done episode.
+
+Counting: every HF step simulated is an HF sample (the ones a rewind discards included: they
+cost simulator time too); every LF step a search spends, successful or not, is an LF sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import multiprocessing
+import os
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization, struct
+
+from mfsjax import sim
+from mfsjax.env import EnvState, NavigationEnv
+from mfsjax.puzzle import (T_H, History, PlanBuffer, PuzzleFlags, SearchConfig, detect,
+                           extract_puzzles, following, init_history, init_plans, mixed_action,
+                           record, solve)
+from mfsjax.puzzle.mixer import advance
+from mfsjax.sac import SAC, Transition, buffer_add
+from mfsjax.train import Chunk, ExploreParams, TrainCarry
+
+Array = Any
+PAPER_COST_RATIO = 36.0  # C_H : C_L measured by the paper (128 rays vs none)
+SIM_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "sim_bench.json"
+SEARCH_FIELDS = {"t_multi": "t_multi", "t_max": "t_max", "n_actions": "n_actions",
+                 "search_horizon": "horizon", "drop_undo": "drop_undo",
+                 "prune_visited": "prune_visited", "margin": "margin"}  # ours -> SearchConfig
+
+
+def _require(ok: bool, field: str, value, allowed: str) -> None:
+    if not ok:
+        raise ValueError(f"MFSConfig.{field}={value!r} is invalid: allowed {allowed}")
+
+
+@dataclass(frozen=True)
+class MFSConfig:
+    """Settings of the methods `mfs` and `expert` (method `sac` ignores them).
+
+    The search fields are SearchConfig's (same defaults: the paper's t_multi 2, t_max 100,
+    Figure 5's six actions; n_actions=3 and drop_undo=True are the authors' code).
+    search_once_per_window: after a rewind for a crash at episode step t, crashes at steps
+    <= t of that episode start no search (as the authors' code). workers: processes solving
+    the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU, 0:
+    always in this process). expert_path: an actor saved by a previous run (its run
+    directory's actor.msgpack), required by method=expert; its dep vehicles then follow the
+    expert's mean action for expert_horizon steps after the rewind, or until they arrive or
+    crash (100: the longest plan a DFS with the default t_max can return).
+    """
+
+    chunk_steps: int = 10  # HF steps per compiled chunk between visits of the host, at most
+    t_h: int = T_H  # back steps: t_start = t - t_h
+    keep_crash_transitions: bool = False  # store the transitions a rewind drops
+    search_once_per_window: bool = True
+    run_ahead: bool = True  # environments done with the cycle's episode start the next one
+    t_multi: int = SearchConfig.t_multi
+    t_max: int = SearchConfig.t_max
+    n_actions: int = SearchConfig.n_actions
+    search_horizon: int = 100  # SearchConfig.horizon: the longest plan in MDP steps
+    drop_undo: bool = SearchConfig.drop_undo
+    prune_visited: bool = SearchConfig.prune_visited
+    margin: float = SearchConfig.margin
+    workers: int = -1
+    parallel_min: int = 16
+    expert_path: str = ""
+    expert_horizon: int = 100
+
+    def __post_init__(self) -> None:
+        is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)
+        for name, low in (("chunk_steps", 1), ("t_h", 0), ("workers", -1), ("parallel_min", 1),
+                          ("expert_horizon", 1)):
+            value = getattr(self, name)
+            _require(is_int(value) and value >= low, name, value, f"an int >= {low}")
+        for name in ("keep_crash_transitions", "search_once_per_window", "run_ahead"):
+            _require(isinstance(getattr(self, name), bool), name, getattr(self, name),
+                     "True or False")
+        _require(isinstance(self.expert_path, str), "expert_path", self.expert_path,
+                 "a file path (str)")
+        _require(is_int(self.search_horizon) and self.search_horizon >= 1, "search_horizon",
+                 self.search_horizon, "an int >= 1")
+        try:
+            self.search()
+        except ValueError as error:
+            raise ValueError(str(error).replace("SearchConfig.horizon", "MFSConfig."
+                                                "search_horizon").replace("SearchConfig.",
+                                                                          "MFSConfig.")) from None
+
+    def search(self) -> SearchConfig:
+        return SearchConfig(**{theirs: getattr(self, ours)
+                               for ours, theirs in SEARCH_FIELDS.items()})
+
+    def plan_horizon(self, max_steps: int) -> int:
+        """The longest plan kept: a plan spends t_multi LF steps per t_multi MDP steps, so it
+        is at most t_max steps long, and at most the search horizon and the episode."""
+        return min(self.t_max, self.search_horizon, max_steps)
+
+    def replace(self, **changes) -> "MFSConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def check_mfs(method: str, mfs_cfg: MFSConfig, steps_per_cycle: int, max_steps: int,
+              buffer_size: int, num_envs: int, n_vehicles: int) -> None:
+    """Settings of an mfs or expert run that are valid alone but not together."""
+    if not isinstance(mfs_cfg, MFSConfig):
+        raise ValueError(f"mfs_cfg={mfs_cfg!r} is invalid: allowed an MFSConfig")
+    rows = (mfs_cfg.t_h + 1) * num_envs * n_vehicles
+    if mfs_cfg.keep_crash_transitions and buffer_size < rows:
+        raise ValueError(
+            f"SACConfig.buffer_size={buffer_size} is invalid with keep_crash_transitions: "
+            f"allowed >= the rows one rewind stores at most ((t_h + 1) * num_envs * "
+            f"n_vehicles = {rows})")
+    if steps_per_cycle != max_steps:
+        raise ValueError(
+            f"TrainConfig.steps_per_cycle={steps_per_cycle} is invalid for method={method!r}: "
+            f"allowed sim.max_steps ({max_steps}), a cycle is one episode of each environment")
+    if method == "expert" and not Path(mfs_cfg.expert_path).is_file():
+        raise ValueError(
+            f"MFSConfig.expert_path={mfs_cfg.expert_path!r} is invalid: allowed the path of an "
+            f"actor saved by a previous run (its run directory's actor.msgpack), which "
+            f"method='expert' needs")
+
+
+@struct.dataclass
+class Episodes:
+    """Two episodes of each environment; episode k writes half k % 2, step t at slot t."""
+
+    obs: Array  # (2, T + 1, E, n, obs_dim) the observation on arriving at step t
+    action: Array  # (2, T, E, n, 2)
+    reward: Array  # (2, T, E, n)
+    shaping: Array  # (2, T, E, n) the progress part of the reward
+    crashed: Array  # (2, T, E, n) bool
+    arrived: Array  # (2, T, E, n) bool
+    from_plan: Array  # (2, T, E, n) bool: the action was the expert's (plan or policy)
+    sim: sim.SimState  # (2, T, E, n, ...) the state step t started from
+
+
+@struct.dataclass
+class MFSState:
+    """What the MFS rollout of one seed carries between chunks and cycles of an epoch."""
+
+    episodes: Episodes
+    history: History  # (E, T_H + 1, ...) the last T_H + 1 states of each environment
+    plans: PlanBuffer  # (E, H, n, 2) each environment's plans
+    episode: Array  # (E,) int32 episodes finished this epoch: the one it works on
+    floor: Array  # (E,) int32 the last rewind's t_start: earlier history slots are stale
+    window_end: Array  # (E,) int32 crashes at steps <= this start no search (-1: none)
+    paused: Array  # (E,) bool waiting for the host on a puzzle
+    puzzle: PuzzleFlags  # (E, ...) the crash each paused environment waits on
+    hf_steps: Array  # () int32 HF steps simulated since the last finish, rewound ones included
+    finite: Array  # () bool every action so far was finite
+
+
+class Decisions(NamedTuple):
+    """The host's answer for the paused environments of one seed (leading (E,) axis)."""
+
+    rewind: Array  # (E,) bool: go back to the puzzle's t_start and follow the new plans
+    plan_action: Array  # (E, H, n, 2) the plans' actions (mfs; unused by expert)
+    plan_length: Array  # (E, n) int32 steps of each vehicle's plan, 0 for no plan
+
+
+class Report(NamedTuple):
+    paused: Array  # (E,) bool
+    complete: Array  # () bool: every environment finished the cycle's episode
+
+
+def _pick(mask, new, old):
+    """Per environment: new where mask (E,) else old, leaf by leaf (env axis first)."""
+    return jax.tree.map(
+        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
+                 expert_act: Callable | None = None, traces: Counter | None = None):
+    """The per-seed device functions of the MFS rollout: (init, chunk, resolve, finish).
+
+    policy(params, obs, env_state, key) -> action is the trained policy's exploration;
+    expert_act(expert_params, obs) -> action makes this the expert method (None: plans from
+    the search). traces counts how often each function is traced (a recompile guard).
+    """
+    cfg, T, E = env.cfg, env.cfg.max_steps, num_envs
+    n = cfg.n_vehicles
+    horizon = 1 if expert_act else mfs_cfg.plan_horizon(T)
+    traces = Counter() if traces is None else traces
+    envs = jnp.arange(E)
+
+    def init(carry: TrainCarry) -> tuple[TrainCarry, MFSState]:
+        """An epoch's start: environments left at the time limit begin a new episode."""
+        traces["init"] += 1
+        key, k_reset = jax.random.split(carry.key)
+        reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, E))
+        ended = carry.env_state.t >= T
+        env_state = _pick(ended, reset_state, carry.env_state)
+        obs = _pick(ended, reset_obs, carry.obs)
+        zeros = lambda *shape, dtype=jnp.float32: jnp.zeros((2,) + shape, dtype)
+        episodes = Episodes(
+            obs=zeros(T + 1, *obs.shape).at[0, 0].set(obs), action=zeros(T, E, n, 2),
+            reward=zeros(T, E, n), shaping=zeros(T, E, n), crashed=zeros(T, E, n, dtype=bool),
+            arrived=zeros(T, E, n, dtype=bool), from_plan=zeros(T, E, n, dtype=bool),
+            sim=jax.tree.map(lambda x: jnp.zeros((2, T) + x.shape, x.dtype), env_state.sim))
+        none = jnp.full((E,), -1, jnp.int32)
+        puzzle = PuzzleFlags(found=jnp.zeros(E, bool), component=jnp.full((E, n), -1, jnp.int32),
+                             t_start=none, t=none, pose=jnp.zeros((E, n, 3)),
+                             target=jnp.zeros((E, n, 2)))
+        state = MFSState(
+            episodes=episodes, history=init_history(env_state.sim, mfs_cfg.t_h),
+            plans=init_plans(n, horizon, (E,)), episode=jnp.zeros(E, jnp.int32),
+            floor=jnp.zeros(E, jnp.int32), window_end=none, paused=jnp.zeros(E, bool),
+            puzzle=puzzle, hf_steps=jnp.int32(0), finite=jnp.bool_(True))
+        return carry.replace(env_state=env_state, obs=obs, key=key), state
+
+    def mix(plans: PlanBuffer, policy_action, obs, expert_params):
+        if expert_act is None:
+            return mixed_action(plans, policy_action)
+        use = following(plans)
+        return jnp.where(use[..., None], expert_act(expert_params, obs), policy_action), use
+
+    def status(state: MFSState, env_state: EnvState, cycle, limit):
+        at_end = env_state.t >= T
+        may_start = at_end & ~state.paused & (state.episode + 1 <= limit)
+        running = ~at_end & ~state.paused & (state.episode <= limit)
+        done = (state.episode > cycle) | ((state.episode == cycle) & at_end & ~state.paused)
+        return may_start, running, done
+
+    def step(loop, cycle, limit, params, expert_params):
+        """One HF step of every environment that may take one (the others stay frozen)."""
+        count, env_state, obs, key, state = loop
+        key, k_reset, k_act, k_step = jax.random.split(key, 4)
+        may_start, _, _ = status(state, env_state, cycle, limit)
+        reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, E))
+        env_state = _pick(may_start, reset_state, env_state)
+        obs = _pick(may_start, reset_obs, obs)
+        episode = state.episode + may_start
+        half = episode % 2
+        ep = state.episodes
+        ep = ep.replace(obs=ep.obs.at[half, jnp.where(may_start, 0, T + 1), envs].set(
+            reset_obs, mode="drop"))
+        plans = state.plans.replace(active=state.plans.active & ~may_start[:, None])
+        floor = jnp.where(may_start, 0, state.floor)
+        window_end = jnp.where(may_start, -1, state.window_end)
+
+        running = ~state.paused & (env_state.t < T) & (episode <= limit)
+        t = env_state.t
+        action, from_plan = mix(plans, policy(params, obs, env_state, k_act), obs,
+                                expert_params)
+        history = _pick(running, record(state.history, env_state.sim, t == 0), state.history)
+        next_obs, next_state, reward, _, _, info = jax.vmap(env.step)(
+            jax.random.split(k_step, E), env_state, action)
+        flags = detect(history, info["crashed"], info["pose"], cfg, floor)
+        search = running & flags.found & (t > window_end)
+
+        slot = jnp.where(running, t, T)  # T and T + 1 are out of range: dropped
+        put = lambda buffer, value: buffer.at[half, slot, envs].set(value, mode="drop")
+        ep = ep.replace(
+            obs=ep.obs.at[half, jnp.where(running, t + 1, T + 1), envs].set(next_obs,
+                                                                             mode="drop"),
+            action=put(ep.action, action), reward=put(ep.reward, reward),
+            shaping=put(ep.shaping, info["shaping"]), crashed=put(ep.crashed, info["crashed"]),
+            arrived=put(ep.arrived, info["arrived"]), from_plan=put(ep.from_plan, from_plan),
+            sim=jax.tree.map(put, ep.sim, env_state.sim))
+        state = state.replace(
+            episodes=ep, history=history, episode=episode, floor=floor, window_end=window_end,
+            plans=_pick(running, advance(plans, info["arrived"], info["crashed"]), plans),
+            paused=state.paused | search, puzzle=_pick(search, flags, state.puzzle),
+            hf_steps=state.hf_steps + jnp.sum(running, dtype=jnp.int32),
+            finite=state.finite & jnp.all(jnp.isfinite(action) | ~running[:, None, None]))
+        return (count + 1, _pick(running, next_state, env_state), _pick(running, next_obs, obs),
+                key, state)
+
+    def chunk(carry: TrainCarry, state: MFSState, cycle, run_ahead, uniform, expert_params):
+        """Up to chunk_steps steps; stops early when the cycle is complete or nothing runs."""
+        traces["chunk"] += 1
+        params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
+        limit = cycle + run_ahead.astype(jnp.int32)
+
+        def go_on(loop):
+            count, env_state, _, _, state = loop
+            may_start, running, done = status(state, env_state, cycle, limit)
+            return (count < mfs_cfg.chunk_steps) & ~jnp.all(done) & jnp.any(may_start | running)
+
+        loop = (jnp.int32(0), carry.env_state, carry.obs, carry.key, state)
+        _, env_state, obs, key, state = jax.lax.while_loop(
+            go_on, lambda loop: step(loop, cycle, limit, params, expert_params), loop)
+        done = status(state, env_state, cycle, limit)[2]
+        carry = carry.replace(env_state=env_state, obs=obs, key=key)
+        return carry, state, Report(paused=state.paused, complete=jnp.all(done))
+
+    def resolve(carry: TrainCarry, state: MFSState, decisions: Decisions):
+        """Rewind where decided (restore S_t_start, reset the plans), unpause everyone."""
+        traces["resolve"] += 1
+        rewind = decisions.rewind & state.paused
+        puzzle = state.puzzle
+        half = state.episode % 2
+        if mfs_cfg.keep_crash_transitions:
+            carry = carry.replace(buffer=_keep_dropped(carry.buffer, state, rewind, mfs_cfg.t_h))
+        start = EnvState(sim=sim.SimState(pose=puzzle.pose, target=puzzle.target,
+                                          active=jnp.ones((E, n), bool)), t=puzzle.t_start)
+        carry = carry.replace(
+            env_state=_pick(rewind, start, carry.env_state),
+            obs=_pick(rewind, state.episodes.obs[half, puzzle.t_start, envs], carry.obs))
+        length = decisions.plan_length
+        plans = PlanBuffer(action=decisions.plan_action, length=length,
+                           step=jnp.zeros_like(length), active=length > 0)
+        window = rewind & mfs_cfg.search_once_per_window
+        state = state.replace(
+            history=state.history.replace(t=jnp.where(rewind, puzzle.t_start - 1,
+                                                      state.history.t)),
+            plans=_pick(rewind, plans, state.plans),
+            floor=jnp.where(rewind, puzzle.t_start, state.floor),
+            window_end=jnp.where(window, puzzle.t, state.window_end),
+            paused=jnp.zeros_like(state.paused))
+        return carry, state
+
+    def finish(carry: TrainCarry, state: MFSState, cycle):
+        """-> carry, state, the cycle's episode of every environment as a Chunk (T, E, ...)
+        to store, and (HF steps simulated since the last finish, planned transitions in it)."""
+        traces["finish"] += 1
+        ep = jax.tree.map(lambda x: x[cycle % 2], state.episodes)
+        t = jnp.broadcast_to(jnp.arange(T, dtype=jnp.int32)[:, None], (T, E))
+        transitions = Transition(obs=ep.obs[:T], action=ep.action, reward=ep.reward,
+                                 next_obs=ep.obs[1:], terminated=jnp.zeros_like(ep.crashed))
+        chunk = Chunk(transitions=transitions, sim=ep.sim, t=t, crashed=ep.crashed,
+                      arrived=ep.arrived, shaping=ep.shaping, truncated=t == T - 1,
+                      finite=state.finite)
+        counts = (state.hf_steps, jnp.sum(ep.from_plan, dtype=jnp.int32))
+        return (carry.replace(env_steps=carry.env_steps + T), state.replace(hf_steps=jnp.int32(0)),
+                chunk, counts)
+
+    return init, chunk, resolve, finish
+
+
+def _keep_dropped(buffer, state: MFSState, rewind, t_h: int):
+    """Store the transitions t_start..t of each rewound environment (the ones the re-simulation
+    will overwrite) in the replay buffer."""
+    ep, puzzle = state.episodes, state.puzzle
+    E = rewind.shape[0]
+    envs = jnp.arange(E)
+    half = state.episode % 2
+    slot = puzzle.t_start[None, :] + jnp.arange(t_h + 1)[:, None]  # (t_h + 1, E)
+    valid = rewind[None, :] & (slot <= puzzle.t[None, :])
+    slot = jnp.minimum(slot, ep.action.shape[1] - 1)
+    at = lambda x, s: x[half[None, :], s, envs[None, :]]
+    rows = Transition(obs=at(ep.obs, slot), action=at(ep.action, slot),
+                      reward=at(ep.reward, slot), next_obs=at(ep.obs, slot + 1),
+                      terminated=jnp.zeros_like(at(ep.crashed, slot)))
+    n = rows.reward.shape[-1]
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), rows)
+    return buffer_add(buffer, flat, valid=jnp.repeat(valid.reshape(-1), n))
+
+
+class Tally(NamedTuple):
+    """Cumulative counts per seed (host side; the HF count comes from the device)."""
+
+    hf_samples: np.ndarray  # (S,) HF steps simulated
+    lf_samples: np.ndarray  # (S,) LF steps the searches spent
+    puzzles_found: np.ndarray  # (S,) puzzles that started a search (or the expert)
+    puzzles_solved: np.ndarray  # (S,) searches that found a plan
+    rewinds: np.ndarray  # (S,) environment rewinds
+    plan_transitions: np.ndarray  # (S,) stored vehicle transitions whose action was planned
+
+    @staticmethod
+    def zeros(seeds: int) -> "Tally":
+        return Tally(*(np.zeros(seeds, np.int64) for _ in Tally._fields))
+
+    @staticmethod
+    def from_record(record: dict) -> "Tally":
+        return Tally(*(np.asarray(record[f"{name}_per_seed"], np.int64)
+                       for name in Tally._fields))
+
+    def add(self, **counts) -> "Tally":
+        return self._replace(**{name: getattr(self, name) + np.asarray(value, np.int64)
+                                for name, value in counts.items()})
+
+
+def _solve_one(task):
+    pose, target, lf_cfg, search = task
+    return solve(pose, target, lf_cfg, **dataclasses.asdict(search))
+
+
+class Solver:
+    """Solves a chunk's puzzles: in this process for a handful, in a process pool for many."""
+
+    def __init__(self, sim_cfg: sim.SimConfig, mfs_cfg: MFSConfig):
+        self.lf = sim_cfg.lf()
+        self.search = mfs_cfg.search()
+        self.workers = (os.cpu_count() or 1) if mfs_cfg.workers < 0 else mfs_cfg.workers
+        self.parallel_min = mfs_cfg.parallel_min
+        self._pool = None
+
+    def solve(self, puzzles) -> list:
+        tasks = [(p.pose, p.target, self.lf.replace(n_vehicles=len(p.dep)), self.search)
+                 for p in puzzles]
+        if self.workers < 2 or len(tasks) < self.parallel_min:
+            return [_solve_one(task) for task in tasks]
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers,
+                                             mp_context=multiprocessing.get_context("spawn"))
+        chunksize = max(1, math.ceil(len(tasks) / (4 * self.workers)))
+        return list(self._pool.map(_solve_one, tasks, chunksize=chunksize))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+class MFS(NamedTuple):
+    """The compiled, seed-vmapped MFS rollout of one configuration, and its host side."""
+
+    init: Callable  # carry -> carry, MFSState (S, ...)
+    chunk: Callable  # carry, state, cycle, run_ahead, uniform, expert -> carry, state, Report
+    resolve: Callable  # carry, state, Decisions (S, E, ...) -> carry, state
+    finish: Callable  # carry, state, cycle -> carry, state, Chunk (S, T, E, ...), counts
+    mfs_cfg: MFSConfig
+    expert: bool
+    horizon: int  # plan horizon H
+    traces: Counter  # traces per function (each should be 1)
+
+
+def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
+             sac: SAC | None = None, expert: bool = False) -> MFS:
+    """Jit and vmap over seeds the functions of `make_rollout` (expert: act with
+    sac.act_mean of the expert's parameters instead of plans)."""
+    traces = Counter()
+    init, chunk, resolve, finish = make_rollout(
+        env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None, traces)
+    horizon = 1 if expert else mfs_cfg.plan_horizon(env.cfg.max_steps)
+    return MFS(
+        init=jax.jit(jax.vmap(init)),
+        chunk=jax.jit(jax.vmap(chunk, in_axes=(0, 0, None, None, None, None)),
+                      donate_argnums=(0, 1)),
+        resolve=jax.jit(jax.vmap(resolve), donate_argnums=(0, 1)),
+        finish=jax.jit(jax.vmap(finish, in_axes=(0, 0, None)), donate_argnums=(0, 1)),
+        mfs_cfg=mfs_cfg, expert=expert, horizon=horizon, traces=traces)
+
+
+def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFlags,
+           expert_horizon: int) -> tuple[Decisions, dict]:
+    """Host side: the puzzles of the paused environments (S, E), solved (mfs) or handed to
+    the expert, as Decisions (S, E, ...) and the chunk's counts per seed."""
+    seeds, num_envs = paused.shape
+    n = puzzle.component.shape[-1]
+    rewind = np.zeros((seeds, num_envs), bool)
+    action = np.zeros((seeds, num_envs, mfs.horizon, n, 2), np.float32)
+    length = np.zeros((seeds, num_envs, n), np.int32)
+    found, solved, lf = (np.zeros(seeds, np.int64) for _ in range(3))
+    puzzles = [(s, p) for s in range(seeds) for p in extract_puzzles(
+        jax.tree.map(lambda x: x[s], puzzle)._replace(found=paused[s]))]
+    for s, _ in puzzles:
+        found[s] += 1
+    if mfs.expert:
+        for s, p in puzzles:
+            rewind[s, p.env] = True
+            length[s, p.env, list(p.dep)] = expert_horizon
+    else:
+        for (s, p), plan in zip(puzzles, solver.solve([p for _, p in puzzles])):
+            lf[s] += plan.lf_steps
+            if plan.success:
+                solved[s] += 1
+                rewind[s, p.env] = True
+                steps = plan.actions[:mfs.horizon]
+                action[s, p.env, :len(steps)][:, list(p.dep)] = steps
+                length[s, p.env, list(p.dep)] = len(steps)
+    # a rewind resets all of the environment's plans: its failed components keep none
+    length[~rewind] = 0
+    counts = {"puzzles_found": found, "puzzles_solved": solved, "lf_samples": lf,
+              "rewinds": rewind.sum(axis=1)}
+    return Decisions(rewind=rewind, plan_action=action, plan_length=length), counts
+
+
+def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, state: MFSState, cycle: int,
+              run_ahead: bool, uniform, expert_params, tally: Tally):
+    """One cycle: chunks until every environment has finished the cycle's episode, the host
+    deciding each chunk's puzzles. -> carry, state, Chunk (S, T, E, ...), tally."""
+    cycle_arg, ahead = jnp.int32(cycle), jnp.asarray(run_ahead)
+    while True:
+        carry, state, report = mfs.chunk(carry, state, cycle_arg, ahead, uniform, expert_params)
+        paused, complete = jax.device_get((report.paused, report.complete))
+        if paused.any():
+            decisions, counts = decide(mfs, solver, paused, jax.device_get(state.puzzle),
+                                       mfs.mfs_cfg.expert_horizon)
+            tally = tally.add(**counts)
+            carry, state = mfs.resolve(carry, state, decisions)
+        if complete.all():
+            break
+    carry, state, chunk, counts = mfs.finish(carry, state, cycle_arg)
+    hf, planned = jax.device_get(counts)
+    return carry, state, chunk, tally.add(hf_samples=hf, plan_transitions=planned)
+
+
+def load_expert(path: str, template):
+    """Actor parameters a previous run saved (`mfsjax.train.train` writes actor.msgpack),
+    checked against `template` (this run's actor: the same network sizes)."""
+    file = Path(path)
+    if not file.is_file():
+        raise ValueError(f"MFSConfig.expert_path={path!r} is invalid: allowed the path of an "
+                         f"actor saved by a previous run (its run directory's actor.msgpack)")
+    try:
+        params = serialization.from_bytes(template, file.read_bytes())
+    except Exception as error:  # msgpack or structure errors alike
+        raise ValueError(f"MFSConfig.expert_path={path!r} is invalid: not an actor of this "
+                         f"network ({error})") from None
+    shapes = lambda tree: {jax.tree_util.keystr(k): np.shape(x)
+                           for k, x in jax.tree_util.tree_leaves_with_path(tree)}
+    want, got = shapes(template), shapes(params)
+    if want != got:
+        differ = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))[:3]
+        raise ValueError(
+            f"MFSConfig.expert_path={path!r} is invalid: its actor is another network than this "
+            f"run's (agent.hidden?): " + ", ".join(
+                f"{k} {got.get(k)} (this run: {want.get(k)})" for k in differ))
+    return jax.tree.map(jnp.asarray, params)
+
+
+@functools.cache
+def sample_costs(sim_cfg: sim.SimConfig) -> dict:
+    """C_H and C_L, microseconds per HF and LF environment step at E = 1.
+
+    From benchmarks/results/sim_bench.json (its jax rows for 128 rays with 10 sub-steps and for
+    no rays with 1) when it is there, else measured now on a naive-policy episode of
+    sim_cfg.hf() and sim_cfg.lf().
+    """
+    if SIM_BENCH.is_file():
+        bench = json.loads(SIM_BENCH.read_text())
+        rows = {(r["n_laser"], r["substeps"]): r["jax_us_per_transition"]
+                for r in bench.get("throughput", []) if r.get("n_envs") == 1}
+        if (128, 10) in rows and (0, 1) in rows:
+            return {"c_hf_us": rows[(128, 10)], "c_lf_us": rows[(0, 1)],
+                    "source": str(SIM_BENCH.relative_to(SIM_BENCH.parents[2])),
+                    "n_vehicles": bench.get("meta", {}).get("n_vehicles")}
+    measured = {name: _us_per_step(cfg) for name, cfg in (("c_hf_us", sim_cfg.hf()),
+                                                          ("c_lf_us", sim_cfg.lf()))}
+    return {**measured, "source": "measured at startup", "n_vehicles": sim_cfg.n_vehicles}
+
+
+def _us_per_step(cfg: sim.SimConfig, steps: int = 100, repeats: int = 5) -> float:
+    """Wall time per step of one environment under the naive policy (warm, best of repeats)."""
+    @jax.jit
+    def episode(state):
+        def body(state, _):
+            state, _ = sim.step(state, sim.naive_policy(state, cfg), cfg)
+            return state, sim.observe(state, cfg)
+        return jax.lax.scan(body, state, None, length=steps)[1]
+    state = sim.reset(jax.random.PRNGKey(0), cfg)
+    jax.block_until_ready(episode(state))
+    best = math.inf
+    for _ in range(repeats):
+        started = time.perf_counter()
+        jax.block_until_ready(episode(state))
+        best = min(best, time.perf_counter() - started)
+    return 1e6 * best / steps
+
+
+def cost_record(tally: Tally, costs: dict) -> dict:
+    """The data cost n_HF C_H + n_LF C_L (measured C, and at the paper's ratio 36, in HF
+    samples), with the counts; means over seeds and per seed."""
+    hf, lf = tally.hf_samples.astype(float), tally.lf_samples.astype(float)
+    measured = hf * costs["c_hf_us"] + lf * costs["c_lf_us"]
+    share = lambda c_lf, c_hf: np.divide(lf * c_lf, hf * c_hf, out=np.zeros_like(hf),
+                                         where=hf > 0)
+    record = {}
+    for name in Tally._fields:
+        values = getattr(tally, name)
+        record[name] = _mean(values)
+        record[f"{name}_per_seed"] = values.tolist()
+    return {**record,
+            "data_cost_us": float(measured.mean()),
+            "data_cost_hf_ratio36": float((hf + lf / PAPER_COST_RATIO).mean()),
+            "lf_cost_share": float(share(costs["c_lf_us"], costs["c_hf_us"]).mean()),
+            "lf_cost_share_ratio36": float(share(1.0, PAPER_COST_RATIO).mean())}
+
+
+def _mean(values: np.ndarray):
+    """An int when every seed has the same count (as sac's), else the float mean."""
+    return int(values[0]) if (values == values[0]).all() else float(values.mean())
