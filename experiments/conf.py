@@ -5,8 +5,10 @@ ExperimentConfig whose `name` is the module's) and `run(cfg, run_dir) -> dict`. 
 adding its name to EXPERIMENTS.
 
 Top-level fields shared by the training experiments: `method`, `seed` (the first seed),
-`seeds` (how many are trained together in one process), `resume` and the `train` node (the
-protocol: cycles, num_envs, eval_every, checkpoint_every, ...). `-m` sweeps run in parallel
+`seeds` (how many are trained together in one process), `resume`, the `train` node (the
+protocol: cycles, num_envs, eval_every, checkpoint_every, ...) and the `mfs` node (the
+settings of methods mfs and expert, `mfsjax.mfs.MFSConfig`: chunk_steps, t_h, t_multi, t_max,
+keep_crash_transitions, expert_path, ...). `-m` sweeps run in parallel
 processes through the joblib launcher (`hydra/launcher=basic` runs them one after another).
 """
 
@@ -20,6 +22,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig
@@ -41,6 +44,7 @@ def _mutable(cls, exclude=()):
 
 
 TrainNode = _mutable(TrainConfig, exclude=TOP_LEVEL_TRAIN_FIELDS)
+MFSNode = _mutable(MFSConfig)
 
 
 @dataclass
@@ -56,6 +60,7 @@ class RunConfig:
     method: str = "sac"
     resume: bool = False
     train: Any = field(default_factory=TrainNode)
+    mfs: Any = field(default_factory=MFSNode)
 
 
 def register() -> ConfigStore:
