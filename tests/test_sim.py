@@ -210,11 +210,11 @@ class TestObservation:
         assert obs.shape == (8, 6, 2 + 128)
         block = obs[..., 2:]
         if n_laser == 0:
-            np.testing.assert_array_equal(block, 1.0)
+            np.testing.assert_array_equal(block, 0.0)
         else:
             ranges = np.asarray(jax.vmap(partial(jit_lidar, cfg=cfg))(random_states))
-            np.testing.assert_allclose(block, np.repeat(ranges, 128 // n_laser, axis=-1) / 3.0,
-                                       rtol=1e-6)
+            np.testing.assert_allclose(block, 1 - np.repeat(ranges, 128 // n_laser, axis=-1) / 3.0,
+                                       atol=1e-6)
         assert np.abs(obs).max() <= 1.5
 
     def test_target_in_own_frame(self):

@@ -106,9 +106,8 @@ def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer):
 
 def test_sac_learns_to_drive_one_vehicle_to_its_targets():
     """Laser off, one vehicle: the mean policy reaches at least 0.8x the naive policy's targets
-    per episode after 3000 updates. The laser block is one slot wide here: 128 constant slots
-    would bury the two target coordinates and slow the first layer's learning severalfold."""
-    sim_cfg = SimConfig(n_vehicles=1, n_laser=0, obs_laser_dim=1)
+    per episode after 3000 updates (the full 128-slot observation, its laser block all 0)."""
+    sim_cfg = SimConfig(n_vehicles=1, n_laser=0)
     train_cfg = TrainConfig(cycles=60, num_envs=4, updates_per_cycle=50, eval_episodes=8,
                             checkpoint_every=0)
     results, _ = train(train_cfg, sim_cfg, SACConfig(), progress=False)

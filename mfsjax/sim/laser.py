@@ -97,12 +97,14 @@ def observe(state: SimState, cfg: SimConfig, xp=jnp):
     """(..., n, 2 + obs_laser_dim) per-vehicle observation, about [-1, 1].
 
     The target in the vehicle's frame (x ahead, y left) divided by the arena side, then the
-    laser block divided by laser_range: with fewer rays than slots each reading is repeated,
-    with no rays the block is constant 1 (paper footnote 1), so one policy fits every level.
+    laser block as proximity, 1 - range / laser_range: 0 where a ray sees nothing, so the
+    (mostly empty) block does not drown the two target inputs; with fewer rays than slots each
+    reading is repeated, with no rays the block is constant 0 (paper footnote 1), so one policy
+    fits every level.
     """
     local = target_in_vehicle_frame(state, xp) / (2 * cfg.arena_half_size)
     if cfg.n_laser == 0:
-        block = xp.ones(local.shape[:-1] + (cfg.obs_laser_dim,), dtype=local.dtype)
+        block = xp.zeros(local.shape[:-1] + (cfg.obs_laser_dim,), dtype=local.dtype)
     else:
-        block = _fill_block(lidar(state, cfg, xp), cfg) / cfg.laser_range
+        block = 1 - _fill_block(lidar(state, cfg, xp), cfg) / cfg.laser_range
     return xp.concatenate([local, block.astype(local.dtype)], axis=-1)
