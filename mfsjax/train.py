@@ -612,11 +612,10 @@ def _progress_bar(enabled: bool, train_cfg: TrainConfig, start_epoch: int):
 def plot_scores(runs: list[dict], path: Path, title: str = "") -> None:
     """Score per epoch (mean and std over seeds), with and without shaping, one line per run
     (results dicts); the naive policy's evaluation score is drawn dashed for reference."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: a notebook's backend stays as it is
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    fig = Figure(figsize=(10, 3.8), layout="constrained")
+    axes = fig.subplots(1, 2)
     for ax, key, label in ((axes[0], "scores", "score"),
                            (axes[1], "scores_unshaped", "score without shaping")):
         for run in runs:
@@ -635,4 +634,3 @@ def plot_scores(runs: list[dict], path: Path, title: str = "") -> None:
     if title:
         fig.suptitle(title)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
