@@ -217,14 +217,11 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
     traces = Counter() if traces is None else traces
     envs = jnp.arange(E)
 
-    def init(carry: TrainCarry) -> tuple[TrainCarry, MFSState]:
-        """An epoch's start: environments left at the time limit begin a new episode."""
+    def init(carry: TrainCarry) -> MFSState:
+        """An epoch's start. An environment left at the time limit by the last epoch counts as
+        in episode -1, so its first step resets it into episode 0."""
         traces["init"] += 1
-        key, k_reset = jax.random.split(carry.key)
-        reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, E))
-        ended = carry.env_state.t >= T
-        env_state = _pick(ended, reset_state, carry.env_state)
-        obs = _pick(ended, reset_obs, carry.obs)
+        env_state, obs = carry.env_state, carry.obs
         zeros = lambda *shape, dtype=jnp.float32: jnp.zeros((2,) + shape, dtype)
         episodes = Episodes(
             obs=zeros(T + 1, *obs.shape).at[0, 0].set(obs), action=zeros(T, E, n, 2),
@@ -237,10 +234,11 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
                              target=jnp.zeros((E, n, 2)))
         state = MFSState(
             episodes=episodes, history=init_history(env_state.sim, mfs_cfg.t_h),
-            plans=init_plans(n, horizon, (E,)), episode=jnp.zeros(E, jnp.int32),
+            plans=init_plans(n, horizon, (E,)),
+            episode=jnp.where(env_state.t >= T, -1, 0).astype(jnp.int32),
             floor=jnp.zeros(E, jnp.int32), window_end=none, paused=jnp.zeros(E, bool),
             puzzle=puzzle, hf_steps=jnp.int32(0), finite=jnp.bool_(True))
-        return carry.replace(env_state=env_state, obs=obs, key=key), state
+        return state
 
     def mix(plans: PlanBuffer, policy_action, obs, expert_params):
         if expert_act is None:
@@ -440,7 +438,7 @@ class Solver:
 class MFS(NamedTuple):
     """The compiled, seed-vmapped MFS rollout of one configuration, and its host side."""
 
-    init: Callable  # carry -> carry, MFSState (S, ...)
+    init: Callable  # carry -> MFSState (S, ...)
     chunk: Callable  # carry, state, cycle, run_ahead, uniform, expert -> carry, state, Report
     resolve: Callable  # carry, state, Decisions (S, E, ...) -> carry, state
     finish: Callable  # carry, state, cycle -> carry, state, Chunk (S, T, E, ...), counts

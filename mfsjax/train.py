@@ -447,7 +447,7 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
         for epoch in range(start_epoch + 1, last_epoch + 1):
             cycle_records, update_records = [], []
             if trainer.mfs is not None:
-                carry, explore_state = trainer.mfs.init(carry)
+                explore_state = trainer.mfs.init(carry)
             for cycle in range((epoch - 1) * train_cfg.eval_every, epoch * train_cfg.eval_every):
                 first_step = cycle * train_cfg.steps_per_cycle
                 uniform = jnp.asarray(first_step < sac_cfg.warmup_steps)

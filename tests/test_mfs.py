@@ -1,0 +1,289 @@
+"""Methods mfs and expert: a planted puzzle detected, rewound, solved and replayed; HF and LF counts
+against counts derived from the puzzles the host saw and a second, serial search; evaluation
+without plans against a plain stepping loop; the expert's actions; determinism; no recompiles."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import serialization, struct
+
+from mfsjax import mfs, sim
+from mfsjax.env import EnvState, NavigationEnv
+from mfsjax.mfs import MFSConfig, Solver, Tally, make_mfs, run_cycle
+from mfsjax.puzzle import Puzzle, extract_puzzles, solve
+from mfsjax.sac import SACConfig, buffer_init, make_sac
+from mfsjax.train import (EVAL_SEED, TrainCarry, TrainConfig, explore_policy, make_trainer,
+                          train)
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
+SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
+TRAIN = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
+                    updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
+MFS_CFG = MFSConfig(chunk_steps=5)
+
+# the planted puzzle: two vehicles whose straight paths cross the origin at the same time
+T_PLANT = 40
+HF = sim.SimConfig(n_vehicles=2, max_steps=T_PLANT)  # 128 rays, 10 sub-steps
+PLANT = sim.make_state(jnp.array([[-1.8, 0.0, 0.0], [0.0, -1.8, np.pi / 2]]),
+                       jnp.array([[1.0, 0.0], [0.0, 1.0]]), HF)
+
+
+def to_first_target(params, obs, env_state, key):
+    """The naive policy towards the planted targets; a vehicle stops once it has a new one."""
+    first = jnp.all(jnp.abs(env_state.sim.target - PLANT.target) < 1e-6, axis=-1)
+    return jnp.where(first[..., None], sim.naive_policy(env_state.sim, HF), 0.0)
+
+
+def naive_hf_run(state, steps):
+    """The bare HF simulator under the naive policy: states, and the first crash step."""
+    states = [state]
+    for t in range(steps):
+        state, info = sim.step(state, sim.naive_policy(state, HF), HF)
+        if bool(info.crashed.any()):
+            return states, t
+        states.append(state)
+    return states, None
+
+
+@struct.dataclass
+class NoAgent:
+    actor_params: jax.Array  # () unused: the planted rollout's policy has no parameters
+
+
+@pytest.fixture(scope="module")
+def planted():
+    """One cycle of one environment from the planted scene, crash transitions kept."""
+    env = NavigationEnv(HF)
+    rollout = make_mfs(env, to_first_target, MFSConfig(keep_crash_transitions=True),
+                       num_envs=1)
+    batch = lambda x: jnp.asarray(x)[None, None]
+    carry = TrainCarry(  # one seed, one environment
+        agent=NoAgent(jnp.zeros(1)),
+        buffer=jax.tree.map(lambda x: x[None], buffer_init(100, env.obs_dim, 2)),
+        env_state=EnvState(sim=jax.tree.map(batch, PLANT), t=batch(0)),
+        obs=batch(sim.observe(PLANT, HF)), key=jax.random.PRNGKey(0)[None],
+        env_steps=jnp.zeros(1, jnp.int32))
+    state = rollout.init(carry)
+    carry, state, chunk, tally = run_cycle(rollout, Solver(HF, rollout.mfs_cfg), carry, state,
+                                           0, False, jnp.asarray(False), None, Tally.zeros(1))
+    return carry, state, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
+
+
+def test_a_planted_puzzle_is_detected_rewound_solved_and_both_vehicles_arrive(planted):
+    carry, state, chunk, tally = planted
+    states, crash = naive_hf_run(PLANT, T_PLANT)
+    t_start = crash - 7
+    assert crash == 8 and t_start == 1  # the puzzle starts after the episode's first step
+    assert (tally.puzzles_found[0], tally.puzzles_solved[0], tally.rewinds[0]) == (1, 1, 1)
+    # the episode stored: the naive steps before t_start, then the plan, no crash, both arrive
+    np.testing.assert_allclose(chunk.sim.pose[:t_start + 1, 0], np.stack(
+        [s.pose for s in states[:t_start + 1]]), atol=1e-5)
+    assert not chunk.crashed.any()
+    arrived = chunk.arrived[:, 0]  # (T, n)
+    assert arrived.any(axis=0).all()
+    plan = solve(states[t_start].pose, states[t_start].target, HF.lf(), 2, 100)
+    assert plan.success
+    np.testing.assert_allclose(chunk.transitions.action[t_start:t_start + 2, 0],
+                               plan.actions[:2], atol=1e-6)
+    assert int(tally.plan_transitions[0]) == int(np.asarray(state.episodes.from_plan).sum())
+
+
+def test_hf_and_lf_counts_of_the_planted_puzzle_are_exact(planted):
+    carry, _, _, tally = planted
+    states, crash = naive_hf_run(PLANT, T_PLANT)
+    t_start = crash - 7
+    dropped = crash - t_start + 1  # steps t_start..crash, simulated then rewound
+    assert int(tally.hf_samples[0]) == T_PLANT + dropped
+    plan = solve(states[t_start].pose, states[t_start].target, HF.lf(), 2, 100)
+    assert int(tally.lf_samples[0]) == plan.lf_steps
+    # keep_crash_transitions: the dropped steps went to the replay buffer, the crash last
+    buffer = jax.tree.map(lambda x: np.asarray(x)[0], carry.buffer)
+    assert int(buffer.size) == dropped * HF.n_vehicles
+    observed = np.stack([sim.observe(s, HF) for s in states[t_start:crash + 1]])
+    np.testing.assert_allclose(buffer.data.obs[:buffer.size].reshape(observed.shape), observed,
+                               atol=1e-5)
+    rewards = buffer.data.reward[:buffer.size].reshape(dropped, HF.n_vehicles)
+    assert (rewards[-1] < HF.r_crash + 1).all() and (rewards[:-1] > -1).all()
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=MFS_CFG)
+
+
+@pytest.fixture(scope="module")
+def reference(trainer, tmp_path_factory):
+    """The mfs run, with every host decision recorded."""
+    decisions = []
+
+    def recording(rollout, solver, paused, puzzle, horizon):
+        answer, counts = decide(rollout, solver, paused, puzzle, horizon)
+        decisions.append((paused, puzzle, answer))
+        return answer, counts
+
+    decide = mfs.decide
+    run_dir = tmp_path_factory.mktemp("mfs")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(mfs, "decide", recording)
+        results, carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False,
+                               trainer=trainer, mfs_cfg=MFS_CFG)
+    return results, carry, decisions, run_dir
+
+
+def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
+    results, carry, decisions, _ = reference
+    stored = TRAIN.cycles * TRAIN.num_envs * SIM.max_steps
+    hf, lf, found, solved = (np.zeros(TRAIN.seeds, int) for _ in range(4))
+    search = MFS_CFG.search()
+    for paused, puzzle, answer in decisions:
+        rewound = np.asarray(answer.rewind)
+        hf += ((puzzle.t - puzzle.t_start + 1) * rewound).sum(axis=1)
+        for s in range(TRAIN.seeds):
+            flags = jax.tree.map(lambda x: x[s], puzzle)._replace(found=paused[s])
+            for p in extract_puzzles(flags):
+                plan = solve(p.pose, p.target, SIM.lf().replace(n_vehicles=len(p.dep)),
+                             search.t_multi, search.t_max)
+                found[s], solved[s], lf[s] = found[s] + 1, solved[s] + plan.success, \
+                    lf[s] + plan.lf_steps
+    assert found.sum() > 0 and solved.sum() > 0  # the run has puzzles to count
+    assert results["final_hf_samples_per_seed"] == (stored + hf).tolist()
+    assert results["final_lf_samples_per_seed"] == lf.tolist()
+    assert results["final_puzzles_found_per_seed"] == found.tolist()
+    assert results["final_puzzles_solved_per_seed"] == solved.tolist()
+    # a rewind drops what it re-simulates: every cycle stores exactly its episodes
+    assert np.asarray(carry.buffer.size).tolist() == [stored * SIM.n_vehicles] * TRAIN.seeds
+    costs = results["costs"]
+    expected = (stored + hf) * costs["c_hf_us"] + lf * costs["c_lf_us"]
+    assert results["data_cost_us"][-1] == pytest.approx(expected.mean())
+    assert results["lf_cost_share_ratio36"][-1] == pytest.approx(
+        np.mean(lf / (36.0 * (stored + hf))))
+
+
+def test_evaluation_never_uses_plans(reference, trainer):
+    """The evaluation scores equal a plain loop of env.step under the mean action alone,
+    although plans ran during training."""
+    results, carry, _, _ = reference
+    assert sum(results["plan_transitions"]) > 0
+    env, sac = trainer.env, trainer.sac
+    episodes = jax.random.split(jax.random.PRNGKey(EVAL_SEED), TRAIN.eval_episodes + 1)
+    step_keys = jax.random.split(episodes[0], SIM.max_steps)  # the evaluation's respawn keys
+    respawn = lambda t, j: jax.random.split(jax.random.split(step_keys[t], 3)[1],
+                                            TRAIN.eval_episodes)[j]
+    step = jax.jit(lambda actor, key, state, obs: env.step(key, state,
+                                                           sac.act_mean(actor, obs))[:3])
+    for s in range(TRAIN.seeds):
+        actor = jax.tree.map(lambda x: x[s], carry.agent.actor_params)
+        scores = []
+        for j, key in enumerate(episodes[1:]):
+            obs, state = env.reset(key)
+            total = 0.0
+            for t in range(SIM.max_steps):
+                obs, state, reward = step(actor, respawn(t, j), state, obs)
+                total += float(reward.sum())
+            scores.append(total)
+        assert results["scores"][-1][s] == pytest.approx(np.mean(scores), abs=1e-3)
+
+
+def test_the_mfs_run_is_deterministic_for_a_seed(reference, trainer):
+    results, carry, _, _ = reference
+    again, carry_again = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer,
+                               mfs_cfg=MFS_CFG)
+    for key in ("scores", "hf_samples", "lf_samples", "puzzles_found", "puzzles_solved"):
+        assert again[key] == results[key], key
+    jax.tree.map(np.testing.assert_array_equal, carry_again, carry)
+    other, _ = train(TRAIN.replace(seed=3), SIM, SAC_CFG, progress=False, trainer=trainer,
+                     mfs_cfg=MFS_CFG)
+    assert other["scores"] != results["scores"]
+
+
+def test_no_recompiles_across_chunks_cycles_and_runs(reference, trainer):
+    _, _, decisions, _ = reference
+    assert len(decisions) >= 2  # several chunks with puzzles, each followed by a resolve
+    assert dict(trainer.mfs.traces) == {"init": 1, "chunk": 1, "resolve": 1, "finish": 1}
+
+
+def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference, trainer):
+    results, carry, _, run_dir = reference
+    path = Path(results["actor"]["path"])
+    assert path == run_dir / "actor.msgpack" and path.is_file()
+    assert sorted(p.name for p in run_dir.glob("actor_seed*.msgpack")) == [
+        "actor_seed0.msgpack", "actor_seed1.msgpack"]
+    cfg = MFS_CFG.replace(expert_path=str(path))
+    expert_params = mfs.load_expert(str(path), trainer.sac.networks.actor_init(
+        jax.random.PRNGKey(1)))
+    best = results["actor"]["seed"] - TRAIN.seed
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b)[best]),
+                 expert_params, carry.agent.actor_params)
+    rollout = make_mfs(trainer.env, explore_policy(trainer.sac), cfg, TRAIN.num_envs,
+                       trainer.sac, expert=True)
+    expert_trainer = trainer._replace(mfs=rollout)
+    out, expert_carry = train(TRAIN.replace(method="expert"), SIM, SAC_CFG, progress=False,
+                              trainer=expert_trainer, mfs_cfg=cfg)
+    assert sum(out["final_puzzles_found_per_seed"]) > 0
+    assert out["lf_samples"][-1] == 0 and sum(out["final_puzzles_solved_per_seed"]) == 0
+    # more cycles by hand: every planned action is the expert's mean action
+    state = rollout.init(expert_carry)
+    tally = Tally.zeros(TRAIN.seeds)
+    for cycle in range(4):
+        expert_carry, state, chunk, tally = run_cycle(
+            rollout, None, expert_carry, state, cycle, False, jnp.asarray(False), expert_params,
+            tally)
+        planned = np.asarray(state.episodes.from_plan[:, cycle % 2])  # (S, T, E, n)
+        obs = np.asarray(chunk.transitions.obs)[planned]
+        np.testing.assert_allclose(np.asarray(chunk.transitions.action)[planned],
+                                   trainer.sac.act_mean(expert_params, obs), atol=1e-5)
+    assert tally.plan_transitions.sum() > 0 and tally.rewinds.sum() > 0
+
+
+def test_expert_without_a_compatible_saved_policy_fails_naming_the_field(tmp_path):
+    with pytest.raises(ValueError, match=r"MFSConfig.expert_path='' is invalid"):
+        train(TRAIN.replace(method="expert"), SIM, SAC_CFG, mfs_cfg=MFS_CFG)
+    other = make_sac(SACConfig(hidden=(4,)), 2 + SIM.obs_laser_dim)  # SAC_CFG: (16,)
+    path = tmp_path / "small.msgpack"
+    path.write_bytes(serialization.to_bytes(other.networks.actor_init(jax.random.PRNGKey(0))))
+    template = make_sac(SAC_CFG, 2 + SIM.obs_laser_dim).networks.actor_init(
+        jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"expert_path=.*another network.*\(4, 2\)"):
+        mfs.load_expert(str(path), template)
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: MFSConfig(t_max=0), "MFSConfig.t_max=0 is invalid: allowed an int >= 1"),
+    (lambda: MFSConfig(n_actions=4), "MFSConfig.n_actions=4 is invalid"),
+    (lambda: MFSConfig(chunk_steps=0), "MFSConfig.chunk_steps=0 is invalid"),
+    (lambda: make_trainer(TRAIN.replace(steps_per_cycle=10, cycles=4), SIM, SAC_CFG),
+     "TrainConfig.steps_per_cycle=10 is invalid for method='mfs': allowed sim.max_steps"),
+])
+def test_bad_settings_fail_naming_field_value_and_allowed(make, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        make()
+
+
+def test_a_process_pool_solves_as_this_process_does():
+    cfg = sim.SimConfig(n_vehicles=3)
+    keys = jax.random.split(jax.random.PRNGKey(3), 6)
+    puzzles = [Puzzle(0, 0, 7, (0, 1, 2), np.asarray(s.pose), np.asarray(s.target))
+               for s in (sim.crossing_scene(k, cfg) for k in keys)]
+    serial = Solver(cfg, MFSConfig(workers=0)).solve(puzzles)
+    pool = Solver(cfg, MFSConfig(workers=2, parallel_min=1))
+    try:
+        pooled = pool.solve(puzzles)
+    finally:
+        pool.close()
+    for a, b in zip(serial, pooled):
+        assert (a.success, a.lf_steps, a.nodes) == (b.success, b.lf_steps, b.nodes)
+        np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_runner_refuses_expert_without_a_saved_policy(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "experiments.run", "experiment=train",
+                          "method=expert", f"hydra.run.dir={tmp_path}"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0
+    assert "MFSConfig.expert_path='' is invalid" in out.stderr, out.stderr[-2000:]
