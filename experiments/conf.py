@@ -27,7 +27,7 @@ from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig
 
-EXPERIMENTS = ("demo", "train", "dfs_table")
+EXPERIMENTS = ("demo", "train", "dfs_table", "fidelity_cost", "data_cost", "compare")
 TOP_LEVEL_TRAIN_FIELDS = ("method", "seed", "seeds")  # TrainConfig fields set at the top level
 
 
@@ -50,7 +50,7 @@ MFSNode = _mutable(MFSConfig)
 @dataclass
 class RunConfig:
     defaults: list[Any] = field(default_factory=lambda: [
-        "_self_", {"sim": "paper"}, {"agent": "sac"}, {"experiment": "train"},
+        "_self_", {"sim": "paper"}, {"agent": "sac"}, {"experiment": "compare"},
         {"override hydra/launcher": "joblib"}])
     sim: Any = MISSING
     agent: Any = MISSING

@@ -1,0 +1,263 @@
+"""Paper Figure 10 (V.D): score vs epoch for sac, mfs and expert, and the HF samples MFS saves.
+
+Each method trains `seeds` seeds together with the paper's protocol (1000 cycles of 100 HF
+transitions and 20 updates, evaluated every 10 cycles, E = 1). `expert` follows the paper: the
+mfs seed with the highest final score gives the well-trained expert policy (its actor is saved
+as expert_actor.msgpack), which then replaces the search for the dep vehicles.
+
+Saving at a fraction f of SAC's final score (paper: 23.0% at f = 1, 22.1% at f = 0.9): the
+threshold is f times the final mean score of SAC's seeds; each method needs the HF samples
+simulated up to the first epoch at which its mean curve over seeds reaches it (a rewind's
+discarded HF steps count), and saving = 1 - hf_method / hf_sac. The 95% interval resamples the
+seeds of both methods with replacement (the threshold recomputed from the resampled SAC seeds);
+a resample in which the method never reaches the threshold has saving -inf, so a low bound
+of None means "does not reach it in at least 2.5% of resamples". The same is reported for the
+score without the shaping term.
+
+`python -m experiments.run experiment=data_cost` runs the paper's protocol; `experiment.seeds`,
+`experiment.cycles` and `experiment.methods` shrink it (they replace the top-level `seeds`,
+`method` and `train.cycles`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.sim_bench import markdown_table
+from experiments.conf import ExperimentConfig, to_dataclass, train_config
+from mfsjax.mfs import MFSConfig
+from mfsjax.sac import SACConfig
+from mfsjax.sim import SimConfig
+from mfsjax.train import METHODS, check_compatible, plot_scores, train
+
+PAPER = {"sac_final_score": 224.3, "saving": {1.0: 0.230, 0.9: 0.221}, "threshold_90": 201.9,
+         "lf_samples": 1936.0, "hf_samples": 100_000, "lf_cost_share_ratio36": 5.4e-4}
+SCORE_KINDS = {"score": "scores", "score_unshaped": "scores_unshaped"}  # -> results key
+
+
+@dataclass
+class Config(ExperimentConfig):
+    name: str = "data_cost"
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    seeds: int = 8
+    cycles: int = 1000
+    fractions: list[float] = field(default_factory=lambda: [1.0, 0.9])  # of SAC's final score
+    resamples: int = 10_000  # bootstrap resamples of the seeds
+    confidence: float = 0.95
+    plot: bool = True
+
+
+def _validate(exp) -> None:
+    methods = list(exp.methods)
+    checks = [
+        ("methods", methods, len(methods) > 0 and set(methods) <= set(METHODS)
+         and len(set(methods)) == len(methods), f"a non-empty list of distinct {METHODS}"),
+        ("methods", methods, "expert" not in methods or "mfs" in methods,
+         "expert only with mfs (its expert is the best mfs seed)"),
+        ("fractions", list(exp.fractions), len(exp.fractions) > 0 and all(
+            0 < f <= 1 for f in exp.fractions), "a non-empty list of numbers in (0, 1]"),
+        ("resamples", exp.resamples, exp.resamples >= 1, ">= 1"),
+        ("confidence", exp.confidence, 0 < exp.confidence < 1, "in (0, 1)"),
+    ]
+    for name, value, ok, allowed in checks:
+        if not ok:
+            raise ValueError(f"experiment.{name}={value!r} is invalid: allowed {allowed}")
+
+
+def hf_to_reach(scores, hf, threshold):
+    """HF samples (mean over seeds) at the first epoch whose mean score over seeds reaches the
+    threshold, inf where none does. scores, hf: (epochs, ..., seeds); threshold: (...)."""
+    curve = np.mean(scores, axis=-1)  # (epochs, ...)
+    reached = curve >= threshold
+    first = np.argmax(reached, axis=0)
+    at_first = np.take_along_axis(np.mean(hf, axis=-1), first[None], axis=0)[0]
+    return np.where(reached.any(axis=0), at_first, np.inf)
+
+
+def saving(sac_scores, sac_hf, scores, hf, fraction):
+    """1 - HF samples the method needs / SAC needs to reach fraction x SAC's final mean score:
+    -inf where the method never reaches it, nan where SAC does not (a negative final score
+    with fraction < 1). Arrays (epochs, ..., seeds)."""
+    threshold = fraction * np.mean(np.asarray(sac_scores)[-1], axis=-1)
+    hf_sac = hf_to_reach(sac_scores, sac_hf, threshold)
+    with np.errstate(invalid="ignore"):
+        ratio = hf_to_reach(scores, hf, threshold) / hf_sac
+    return np.where(np.isfinite(hf_sac), 1.0 - ratio, np.nan)
+
+
+def bootstrap_saving(sac_scores, sac_hf, scores, hf, fraction: float, resamples: int,
+                     confidence: float = 0.95, seed: int = 0) -> dict:
+    """The saving at `fraction` and its percentile interval over seed resamples (of those in
+    which SAC reaches the threshold); None stands for -inf (not reached) or undefined.
+
+    sac_scores, sac_hf: (epochs, seeds_sac); scores, hf: (epochs, seeds) of the method.
+    """
+    sac_scores, sac_hf, scores, hf = (np.asarray(a, float) for a in (sac_scores, sac_hf,
+                                                                     scores, hf))
+    rng = np.random.default_rng(seed)
+    i = rng.integers(sac_scores.shape[1], size=(resamples, sac_scores.shape[1]))
+    j = rng.integers(scores.shape[1], size=(resamples, scores.shape[1]))
+    samples = saving(sac_scores[:, i], sac_hf[:, i], scores[:, j], hf[:, j], fraction)
+    defined = ~np.isnan(samples)
+    tail = (1 - confidence) / 2
+    low, high = (np.quantile(samples[defined], [tail, 1 - tail], method="inverted_cdf")
+                 if defined.any() else (np.nan, np.nan))
+    finite = lambda x: float(x) if math.isfinite(x) else None
+    threshold = fraction * sac_scores[-1].mean()
+    return {"fraction": fraction, "threshold": float(threshold),
+            "hf_sac": finite(hf_to_reach(sac_scores, sac_hf, threshold)),
+            "hf_method": finite(hf_to_reach(scores, hf, threshold)),
+            "saving": finite(saving(sac_scores, sac_hf, scores, hf, fraction)),
+            "low": finite(low), "high": finite(high),
+            "reached_fraction": float(np.isfinite(samples[defined]).mean()) if defined.any()
+            else None, "defined_fraction": float(defined.mean()), "resamples": resamples,
+            "confidence": confidence}
+
+
+def run(cfg, run_dir: Path) -> dict:
+    exp = cfg.experiment
+    _validate(exp)
+    sim_cfg = to_dataclass(SimConfig, cfg.sim)
+    sac_cfg = to_dataclass(SACConfig, cfg.agent)
+    mfs_cfg = to_dataclass(MFSConfig, cfg.mfs)
+    base = train_config(cfg).replace(seeds=exp.seeds, cycles=exp.cycles)
+    for method in {{"expert": "mfs"}.get(m, m) for m in exp.methods}:  # expert's file: later
+        check_compatible(base.replace(method=method), sim_cfg, sac_cfg, mfs_cfg)
+    started = time.perf_counter()
+    runs = {}
+    for method in [m for m in METHODS if m in exp.methods]:
+        method_cfg = mfs_cfg
+        if method == "expert":  # the paper's expert: the mfs seed with the best final score
+            method_cfg = mfs_cfg.replace(expert_path=runs["mfs"]["actor"]["path"])
+        runs[method], _ = train(base.replace(method=method), sim_cfg, sac_cfg,
+                                run_dir=run_dir / method, mfs_cfg=method_cfg)
+        runs[method]["hf_samples_by_seed"] = per_seed_hf(run_dir / method)
+    results = summarise(runs, exp, sim_cfg, base)
+    results["wall_time_s"] = time.perf_counter() - started
+    if exp.plot:
+        results["plots"] = plot(results, runs, run_dir)
+    print(tables(results))
+    return results
+
+
+def per_seed_hf(method_dir: Path) -> list[list[float]]:
+    """(epochs, seeds) HF samples simulated by the end of each epoch, from metrics.jsonl."""
+    lines = (method_dir / "metrics.jsonl").read_text().splitlines()
+    return [json.loads(line)["hf_samples_per_seed"] for line in lines]
+
+
+def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
+    """Per method: final scores, samples, searches, cost shares; vs sac: the savings."""
+    methods = {}
+    for method, result in runs.items():
+        hf = np.asarray(result["hf_samples_by_seed"], float)
+        methods[method] = {
+            "final_score": result["final_score"], "final_score_std": result["final_score_std"],
+            "final_score_unshaped": result["final_score_unshaped"],
+            "final_score_unshaped_std": float(np.std(result["scores_unshaped"][-1])),
+            "final_score_by_seed": result["scores"][-1],
+            "hf_samples": float(hf[-1].mean()),
+            "hf_samples_stored": base.cycles * base.steps_per_cycle * base.num_envs,
+            **{name: _final(result.get(name)) for name in (
+                "lf_samples", "puzzles_found", "puzzles_solved", "rewinds", "plan_transitions",
+                "lf_cost_share", "lf_cost_share_ratio36", "data_cost_us",
+                "data_cost_hf_ratio36")},
+            "costs": result.get("costs"), "actor": result.get("actor"),
+            "reaches_per_episode": result["reaches_per_episode"],
+            "crashes_per_episode": result["crashes_per_episode"],
+            "wall_time_s": result["wall_time_s"],
+            "epochs": result["epochs"], "scores": result["scores"],
+            "scores_unshaped": result["scores_unshaped"], "hf_samples_by_epoch": hf.tolist()}
+    savings = {}
+    if "sac" in runs:
+        sac = runs["sac"]
+        for method in (m for m in runs if m != "sac"):
+            savings[method] = {
+                kind: [bootstrap_saving(sac[key], sac["hf_samples_by_seed"],
+                                        runs[method][key], runs[method]["hf_samples_by_seed"],
+                                        f, exp.resamples,
+                                        exp.confidence) for f in exp.fractions]
+                for kind, key in SCORE_KINDS.items()}
+    first = next(iter(runs.values()))
+    return {"methods": methods, "savings": savings, "naive": first["naive"],
+            "protocol": {"seeds": base.seeds, "cycles": base.cycles,
+                         "steps_per_cycle": base.steps_per_cycle,
+                         "updates_per_cycle": base.updates_per_cycle,
+                         "eval_every": base.eval_every, "num_envs": base.num_envs,
+                         "n_vehicles": sim_cfg.n_vehicles, "n_laser": sim_cfg.n_laser},
+            "paper": {**PAPER, "saving": {str(k): v for k, v in PAPER["saving"].items()}}}
+
+
+def _final(value):
+    """The last epoch's value of a per-epoch list, a number as it is."""
+    return value[-1] if isinstance(value, list) else value
+
+
+def tables(results: dict) -> str:
+    p = results["protocol"]
+    fmt = lambda x, spec=".1f": "-" if x is None else format(x, spec)
+    header = ["method", "final score", "unshaped", "HF samples", "LF samples",
+              "puzzles found / solved", "LF cost share (ours / ratio 36)", "train s"]
+    lines = []
+    for method, m in results["methods"].items():
+        lines.append([method, f"{m['final_score']:.1f} +- {m['final_score_std']:.1f}",
+                      f"{m['final_score_unshaped']:.1f}", f"{m['hf_samples']:.0f}",
+                      fmt(m["lf_samples"], ".0f"),
+                      f"{fmt(m['puzzles_found'], '.0f')} / {fmt(m['puzzles_solved'], '.0f')}",
+                      f"{fmt(m['lf_cost_share'], '.2e')} / "
+                      f"{fmt(m['lf_cost_share_ratio36'], '.2e')}", f"{m['wall_time_s']:.0f}"])
+    paper = results["paper"]
+    lines.append(["paper sac / mfs", f"{paper['sac_final_score']}", "-",
+                  f"{paper['hf_samples']}", f"{paper['lf_samples']:.0f}", "-",
+                  f"- / {paper['lf_cost_share_ratio36']:.1e}", "-"])
+    parts = [f"{p['seeds']} seeds x {p['cycles']} cycles ({p['steps_per_cycle']} HF steps, "
+             f"{p['updates_per_cycle']} updates each; E = {p['num_envs']}), {p['n_vehicles']} "
+             f"vehicles, {p['n_laser']} rays; naive policy score {results['naive']['score']:.1f}",
+             markdown_table(header, lines)]
+    save_header = ["method", "score", "fraction", "threshold", "HF sac", "HF method",
+                   "saving [95% CI]", "reached", "paper"]
+    save_lines = []
+    for method, kinds in results["savings"].items():
+        for kind, rows in kinds.items():
+            for r in rows:
+                paper_saving = paper["saving"].get(str(r["fraction"])) if kind == "score" else None
+                save_lines.append([
+                    method, kind, f"{r['fraction']:.0%}", f"{r['threshold']:.1f}",
+                    fmt(r["hf_sac"], ".0f"), fmt(r["hf_method"], ".0f"),
+                    f"{fmt(r['saving'], '.1%')} [{fmt(r['low'], '.1%')}, "
+                    f"{fmt(r['high'], '.1%')}]", fmt(r["reached_fraction"], ".0%"),
+                    fmt(paper_saving, ".1%")])
+    if save_lines:
+        parts += ["HF samples saved vs sac (reached: share of resamples where the method "
+                  "reaches the threshold)", markdown_table(save_header, save_lines)]
+    return "\n".join(parts)
+
+
+def plot(results: dict, runs: dict, run_dir: Path) -> list[str]:
+    """data_cost.png: Fig. 10 (score vs epoch, mean and std over seeds, with and without
+    shaping); data_cost_hf.png: mean score vs HF samples with the saving thresholds."""
+    from matplotlib.figure import Figure
+
+    plot_scores(list(runs.values()), run_dir / "data_cost.png",
+                title=f"score vs epoch ({results['protocol']['seeds']} seeds)")
+    fig = Figure(figsize=(6, 3.8), layout="constrained")
+    ax = fig.subplots()
+    for method, m in results["methods"].items():
+        ax.plot(np.mean(m["hf_samples_by_epoch"], axis=1), np.mean(m["scores"], axis=1),
+                label=method)
+    for r in results["savings"].get("mfs", {}).get("score", []):
+        ax.axhline(r["threshold"], color="gray", linestyle=":", linewidth=1)
+        ax.text(0, r["threshold"], f" {r['fraction']:.0%} of sac final", fontsize=7,
+                va="bottom", color="gray")
+    ax.set_xlabel("HF samples simulated (mean over seeds)")
+    ax.set_ylabel("evaluation score (mean over seeds)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.savefig(run_dir / "data_cost_hf.png", dpi=120)
+    return [str(run_dir / "data_cost.png"), str(run_dir / "data_cost_hf.png")]
