@@ -195,6 +195,7 @@ class Decisions(NamedTuple):
 class Report(NamedTuple):
     paused: Array  # (E,) bool
     complete: Array  # () bool: every environment finished the cycle's episode
+    steps: Array  # () int32 steps the chunk took (in lockstep over the environments)
 
 
 def _pick(mask, new, old):
@@ -205,7 +206,7 @@ def _pick(mask, new, old):
 
 def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
                  expert_act: Callable | None = None, traces: Counter | None = None):
-    """The per-seed device functions of the MFS rollout: (init, chunk, resolve, finish).
+    """The per-seed device functions of the MFS rollout, a SeedRollout.
 
     policy(params, obs, env_state, key) -> action is the trained policy's exploration;
     expert_act(expert_params, obs) -> action makes this the expert method (None: plans from
@@ -253,11 +254,20 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         done = (state.episode > cycle) | ((state.episode == cycle) & at_end & ~state.paused)
         return may_start, running, done
 
-    def step(loop, cycle, limit, params, expert_params):
-        """One HF step of every environment that may take one (the others stay frozen)."""
-        count, env_state, obs, key, state = loop
-        key, k_reset, k_act, k_step = jax.random.split(key, 4)
-        may_start, _, _ = status(state, env_state, cycle, limit)
+    def go_on(loop, cycle, limit):
+        """() bool: the chunk goes on: under chunk_steps steps, the cycle not complete, and
+        some environment can step."""
+        count, env_state, _, _, state = loop
+        may_start, running, done = status(state, env_state, cycle, limit)
+        return (count < mfs_cfg.chunk_steps) & ~jnp.all(done) & jnp.any(may_start | running)
+
+    def step(loop, params, cycle, limit, expert_params):
+        """One HF step of every environment that may take one (the others stay frozen); a
+        no-op once go_on is False, so that seeds stepped together stop on their own."""
+        proceed = go_on(loop, cycle, limit)
+        count, env_state, obs, old_key, state = loop
+        key, k_reset, k_act, k_step = jax.random.split(old_key, 4)
+        may_start = status(state, env_state, cycle, limit)[0] & proceed
         reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, E))
         env_state = _pick(may_start, reset_state, env_state)
         obs = _pick(may_start, reset_obs, obs)
@@ -270,7 +280,7 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         floor = jnp.where(may_start, 0, state.floor)
         window_end = jnp.where(may_start, -1, state.window_end)
 
-        running = ~state.paused & (env_state.t < T) & (episode <= limit)
+        running = ~state.paused & (env_state.t < T) & (episode <= limit) & proceed
         t = env_state.t
         action, from_plan = mix(plans, policy(params, obs, env_state, k_act), obs,
                                 expert_params)
@@ -295,26 +305,13 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
             paused=state.paused | search, puzzle=_pick(search, flags, state.puzzle),
             hf_steps=state.hf_steps + jnp.sum(running, dtype=jnp.int32),
             finite=state.finite & jnp.all(jnp.isfinite(action) | ~running[:, None, None]))
-        return (count + 1, _pick(running, next_state, env_state), _pick(running, next_obs, obs),
-                key, state)
+        return (count + proceed, _pick(running, next_state, env_state),
+                _pick(running, next_obs, obs), jnp.where(proceed, key, old_key), state)
 
-    def chunk(carry: TrainCarry, state: MFSState, cycle, run_ahead, uniform, expert_params):
-        """Up to chunk_steps steps; stops early when the cycle is complete or nothing runs."""
-        traces["chunk"] += 1
-        params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
-        limit = cycle + run_ahead.astype(jnp.int32)
-
-        def go_on(loop):
-            count, env_state, _, _, state = loop
-            may_start, running, done = status(state, env_state, cycle, limit)
-            return (count < mfs_cfg.chunk_steps) & ~jnp.all(done) & jnp.any(may_start | running)
-
-        loop = (jnp.int32(0), carry.env_state, carry.obs, carry.key, state)
-        _, env_state, obs, key, state = jax.lax.while_loop(
-            go_on, lambda loop: step(loop, cycle, limit, params, expert_params), loop)
+    def report(loop, cycle, limit) -> Report:
+        count, env_state, _, _, state = loop
         done = status(state, env_state, cycle, limit)[2]
-        carry = carry.replace(env_state=env_state, obs=obs, key=key)
-        return carry, state, Report(paused=state.paused, complete=jnp.all(done))
+        return Report(paused=state.paused, complete=jnp.all(done), steps=count)
 
     def resolve(carry: TrainCarry, state: MFSState, decisions: Decisions):
         """Rewind where decided (restore S_t_start, reset the plans), unpause everyone."""
@@ -357,7 +354,19 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         return (carry.replace(env_steps=carry.env_steps + T), state.replace(hf_steps=jnp.int32(0)),
                 chunk, counts)
 
-    return init, chunk, resolve, finish
+    return SeedRollout(init=init, go_on=go_on, step=step, report=report, resolve=resolve,
+                       finish=finish)
+
+
+class SeedRollout(NamedTuple):
+    """The MFS rollout of one seed. A chunk's loop carries (steps, env_state, obs, key, state)."""
+
+    init: Callable  # carry -> MFSState
+    go_on: Callable  # loop, cycle, limit -> () bool
+    step: Callable  # loop, ExploreParams, cycle, limit, expert_params -> loop
+    report: Callable  # loop, cycle, limit -> Report
+    resolve: Callable  # carry, state, Decisions -> carry, state
+    finish: Callable  # carry, state, cycle -> carry, state, Chunk, counts
 
 
 def _keep_dropped(buffer, state: MFSState, rewind, t_h: int):
@@ -451,17 +460,39 @@ class MFS(NamedTuple):
 def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
              sac: SAC | None = None, expert: bool = False) -> MFS:
     """Jit and vmap over seeds the functions of `make_rollout` (expert: act with
-    sac.act_mean of the expert's parameters instead of plans)."""
+    sac.act_mean of the expert's parameters instead of plans).
+
+    A chunk's while loop runs outside the vmap over seeds, each seed's step masking itself
+    once it is done: a vmapped while loop would select between the old and the new carry every
+    step, copying the episode buffers (4x slower at E = 1024).
+    """
     traces = Counter()
-    init, chunk, resolve, finish = make_rollout(
-        env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None, traces)
+    seed = make_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
+                        traces)
     horizon = 1 if expert else mfs_cfg.plan_horizon(env.cfg.max_steps)
+
+    def chunk(carry: TrainCarry, state: MFSState, cycle, run_ahead, uniform, expert_params):
+        """Up to chunk_steps steps of every seed; a seed stops early when its cycle is
+        complete or nothing of it can step."""
+        traces["chunk"] += 1
+        limit = cycle + run_ahead.astype(jnp.int32)
+        params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
+        seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
+        loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
+                state)
+        loop = jax.lax.while_loop(
+            lambda loop: jnp.any(seeds(seed.go_on, None, None)(loop, cycle, limit)),
+            lambda loop: seeds(seed.step, ExploreParams(0, None), None, None, None)(
+                loop, params, cycle, limit, expert_params), loop)
+        _, env_state, obs, key, state = loop
+        return (carry.replace(env_state=env_state, obs=obs, key=key), state,
+                seeds(seed.report, None, None)(loop, cycle, limit))
+
     return MFS(
-        init=jax.jit(jax.vmap(init)),
-        chunk=jax.jit(jax.vmap(chunk, in_axes=(0, 0, None, None, None, None)),
-                      donate_argnums=(0, 1)),
-        resolve=jax.jit(jax.vmap(resolve), donate_argnums=(0, 1)),
-        finish=jax.jit(jax.vmap(finish, in_axes=(0, 0, None)), donate_argnums=(0, 1)),
+        init=jax.jit(jax.vmap(seed.init)),
+        chunk=jax.jit(chunk, donate_argnums=(0, 1)),
+        resolve=jax.jit(jax.vmap(seed.resolve), donate_argnums=(0, 1)),
+        finish=jax.jit(jax.vmap(seed.finish, in_axes=(0, 0, None)), donate_argnums=(0, 1)),
         mfs_cfg=mfs_cfg, expert=expert, horizon=horizon, traces=traces)
 
 
@@ -500,18 +531,34 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
 
 
 def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, state: MFSState, cycle: int,
-              run_ahead: bool, uniform, expert_params, tally: Tally):
+              run_ahead: bool, uniform, expert_params, tally: Tally,
+              timings: Counter | None = None):
     """One cycle: chunks until every environment has finished the cycle's episode, the host
-    deciding each chunk's puzzles. -> carry, state, Chunk (S, T, E, ...), tally."""
+    deciding each chunk's puzzles. -> carry, state, Chunk (S, T, E, ...), tally.
+
+    timings, when given, accumulates seconds spent rolling out ("rollout": chunk calls until
+    their flags are back), deciding ("search") and rewinding ("resolve", dispatch only), and
+    counts "chunks" and lockstep "steps" (of the first seed).
+    """
     cycle_arg, ahead = jnp.int32(cycle), jnp.asarray(run_ahead)
+    timings = Counter() if timings is None else timings
+    clock = time.perf_counter
     while True:
+        started = clock()
         carry, state, report = mfs.chunk(carry, state, cycle_arg, ahead, uniform, expert_params)
-        paused, complete = jax.device_get((report.paused, report.complete))
+        paused, complete, steps = jax.device_get(report)
+        timings["rollout"] += clock() - started
+        timings["chunks"] += 1
+        timings["steps"] += int(steps[0])
         if paused.any():
+            started = clock()
             decisions, counts = decide(mfs, solver, paused, jax.device_get(state.puzzle),
                                        mfs.mfs_cfg.expert_horizon)
             tally = tally.add(**counts)
+            timings["search"] += clock() - started
+            started = clock()
             carry, state = mfs.resolve(carry, state, decisions)
+            timings["resolve"] += clock() - started
         if complete.all():
             break
     carry, state, chunk, counts = mfs.finish(carry, state, cycle_arg)

@@ -1,0 +1,176 @@
+"""Wall time per training cycle of the mfs method beside sac's, in the same process (issue 5.7).
+
+    python -m benchmarks.mfs_bench                     # E = 1 (the paper) and E = 1024
+    python -m benchmarks.mfs_bench --envs 1 --cycles 10
+    python -m benchmarks.mfs_bench --quick             # E = 1, 3 cycles
+
+The paper's settings: 6 vehicles, 128 rays, 10 sub-steps, cycles of 100 HF steps per
+environment, 20 SAC updates of batch 256 on the 128-128 MLP; the search with t_multi 2,
+t_max 100. A cycle is what `mfsjax.train.train` runs: the rollout (for mfs: chunks, searches,
+rewinds), storing the cycle's transitions, the updates. Both methods start from the same fresh
+actor (its own sampled actions, not the warm-up's uniform ones, so crashes are those of an
+untrained policy) and run their cycles alternately, so other load on the machine hurts both
+alike. The measured cycles of mfs form one epoch (environments run ahead except in the last,
+which drains, as in `train`). Reported: median and mean seconds per cycle, their ratio, and per
+mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps, chunks,
+and where its time went. Prints a table and writes JSON (default
+benchmarks/results/mfs_bench.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections import Counter
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfsjax import mfs
+from mfsjax.sac import SACConfig
+from mfsjax.sim import SimConfig
+from mfsjax.train import TrainConfig, make_trainer, seed_keys
+
+TARGET_RATIO = 1.5
+DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
+
+
+def cycle_runners(num_envs: int, mfs_cfg: mfs.MFSConfig):
+    """-> {method: (init, cycle)} for sac and mfs at the paper's settings with E envs;
+    cycle(carry, state, c, run_ahead, timings) runs training cycle c and blocks."""
+    sim_cfg = SimConfig()
+    sac_cfg = SACConfig(buffer_size=max(100_000, 100 * num_envs * sim_cfg.n_vehicles))
+    runners = {}
+    for method in ("sac", "mfs"):
+        train_cfg = TrainConfig(method=method, num_envs=num_envs)
+        trainer = make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
+        solver = mfs.Solver(sim_cfg, mfs_cfg) if method == "mfs" else None
+        acting = jnp.asarray(False)  # the actor's own actions
+
+        def cycle(carry, state, c, run_ahead, timings, trainer=trainer, solver=solver):
+            tally = mfs.Tally.zeros(1)
+            if trainer.mfs is None:
+                carry, chunk = trainer.rollout_chunk(carry, acting)
+            else:
+                carry, state, chunk, tally = mfs.run_cycle(
+                    trainer.mfs, solver, carry, state, c, run_ahead, acting, None, tally,
+                    timings)
+            trainer.cycle_metrics(chunk)
+            carry = trainer.store_chunk(carry, chunk)
+            carry, _ = trainer.update_k(carry)
+            jax.block_until_ready(carry)
+            return carry, state, tally
+
+        def init(trainer=trainer):
+            carry = trainer.init(seed_keys(TrainConfig()))
+            return carry, (trainer.mfs.init(carry) if trainer.mfs else None)
+
+        runners[method] = (init, cycle, solver)
+    return runners
+
+
+def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
+            quiet: bool) -> dict:
+    runners = cycle_runners(num_envs, mfs_cfg)
+    states = {method: init() for method, (init, _, _) in runners.items()}
+    seconds = {method: [] for method in runners}
+    per_cycle, timings_all = [], Counter()
+    total = warmup + cycles
+    for c in range(total):
+        for method, (_, cycle, _) in runners.items():
+            carry, state = states[method]
+            timings = Counter()
+            started = time.perf_counter()
+            carry, state, tally = cycle(carry, state, c, c < total - 1, timings)
+            elapsed = time.perf_counter() - started
+            states[method] = (carry, state)
+            if c < warmup:
+                continue
+            seconds[method].append(elapsed)
+            if method == "mfs":
+                timings_all.update(timings)
+                per_cycle.append({
+                    "seconds": elapsed, "hf_samples": int(tally.hf_samples[0]),
+                    "puzzles_found": int(tally.puzzles_found[0]),
+                    "puzzles_solved": int(tally.puzzles_solved[0]),
+                    "lf_samples": int(tally.lf_samples[0]), "rewinds": int(tally.rewinds[0]),
+                    "drain": c == total - 1, **{k: float(v) for k, v in timings.items()}})
+        if not quiet:
+            print(f"  E={num_envs} cycle {c}{' (warm-up)' if c < warmup else ''}: "
+                  + ", ".join(f"{m} {s[-1]:.3f} s" for m, s in seconds.items() if s
+                              and c >= warmup), flush=True)
+    for _, _, solver in runners.values():
+        if solver:
+            solver.close()
+    stats = {method: {"median_s": float(np.median(s)), "mean_s": float(np.mean(s)),
+                      "cycles_s": s} for method, s in seconds.items()}
+    mean = lambda key: float(np.mean([row.get(key, 0.0) for row in per_cycle]))
+    return {
+        "n_envs": num_envs, **{f"{m}_{k}": v for m, d in stats.items() for k, v in d.items()},
+        "ratio_median": stats["mfs"]["median_s"] / stats["sac"]["median_s"],
+        "ratio_mean": stats["mfs"]["mean_s"] / stats["sac"]["mean_s"],
+        "per_cycle": per_cycle,
+        **{f"mfs_{key}_per_cycle": mean(key) for key in (
+            "hf_samples", "puzzles_found", "puzzles_solved", "lf_samples", "rewinds", "steps",
+            "chunks", "rollout", "search", "resolve")},
+    }
+
+
+def table(rows: list[dict]) -> str:
+    head = (f"{'E':>5} {'sac s/cycle':>12} {'mfs s/cycle':>12} {'ratio':>6} {'hf/cycle':>9} "
+            f"{'found':>7} {'solved':>7} {'lf/cycle':>9} {'steps':>6} {'chunks':>6} "
+            f"{'roll s':>7} {'search s':>8}")
+    lines = [head]
+    for r in rows:
+        lines.append(
+            f"{r['n_envs']:>5} {r['sac_median_s']:>12.3f} {r['mfs_median_s']:>12.3f} "
+            f"{r['ratio_median']:>6.2f} {r['mfs_hf_samples_per_cycle']:>9.0f} "
+            f"{r['mfs_puzzles_found_per_cycle']:>7.1f} {r['mfs_puzzles_solved_per_cycle']:>7.1f} "
+            f"{r['mfs_lf_samples_per_cycle']:>9.0f} {r['mfs_steps_per_cycle']:>6.0f} "
+            f"{r['mfs_chunks_per_cycle']:>6.1f} {r['mfs_rollout_per_cycle']:>7.3f} "
+            f"{r['mfs_search_per_cycle']:>8.3f}")
+    lines.append(f"(medians over the measured cycles; ratio = mfs / sac, target <= "
+                 f"{TARGET_RATIO}; hf, found, solved, lf, steps, chunks, roll and search are "
+                 f"means per mfs cycle)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 1024])
+    parser.add_argument("--cycles", type=int, nargs="+", default=[20, 4],
+                        help="measured cycles per entry of --envs (the last value repeats)")
+    parser.add_argument("--warmup", type=int, default=1, help="cycles before measuring")
+    parser.add_argument("--chunk-steps", type=int, default=mfs.MFSConfig.chunk_steps)
+    parser.add_argument("--workers", type=int, default=mfs.MFSConfig.workers)
+    parser.add_argument("--quick", action="store_true", help="E = 1, 3 cycles")
+    parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.envs, args.cycles = [1], [3]
+    mfs_cfg = mfs.MFSConfig(chunk_steps=args.chunk_steps, workers=args.workers)
+    rows = []
+    for i, num_envs in enumerate(args.envs):
+        cycles = args.cycles[min(i, len(args.cycles) - 1)]
+        rows.append(measure(num_envs, cycles, args.warmup, mfs_cfg, args.quiet))
+    print(table(rows))
+    result = {"meta": {"jax": jax.__version__, "backend": jax.default_backend(),
+                       "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
+                       "machine": platform.machine(), "load_average": os.getloadavg(),
+                       "mfs_config": mfs_cfg.__dict__, "args": {k: str(v) for k, v in
+                                                               vars(args).items()}},
+              "target_ratio": TARGET_RATIO, "rows": rows}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
