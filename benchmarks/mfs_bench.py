@@ -10,8 +10,7 @@ t_max 100. A cycle is what `mfsjax.train.train` runs: the rollout (for mfs: chun
 rewinds), storing the cycle's transitions, the updates. Both methods start from the same fresh
 actor (its own sampled actions, not the warm-up's uniform ones, so crashes are those of an
 untrained policy) and run their cycles alternately, so other load on the machine hurts both
-alike. The measured cycles of mfs form one epoch (environments run ahead except in the last,
-which drains, as in `train`). Reported: median and mean seconds per cycle, their ratio, and per
+alike. Reported: median and mean seconds per cycle, their ratio, and per
 mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps, chunks,
 and where its time went. Prints a table and writes JSON (default
 benchmarks/results/mfs_bench.json).
@@ -41,8 +40,8 @@ DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
 
 
 def cycle_runners(num_envs: int, mfs_cfg: mfs.MFSConfig):
-    """-> {method: (init, cycle)} for sac and mfs at the paper's settings with E envs;
-    cycle(carry, state, c, run_ahead, timings) runs training cycle c and blocks."""
+    """-> {method: (init, cycle, solver)} for sac and mfs at the paper's settings with E
+    environments; cycle(carry, c, timings) runs training cycle c and blocks."""
     sim_cfg = SimConfig()
     sac_cfg = SACConfig(buffer_size=max(100_000, 100 * num_envs * sim_cfg.n_vehicles))
     runners = {}
@@ -52,24 +51,20 @@ def cycle_runners(num_envs: int, mfs_cfg: mfs.MFSConfig):
         solver = mfs.Solver(sim_cfg, mfs_cfg) if method == "mfs" else None
         acting = jnp.asarray(False)  # the actor's own actions
 
-        def cycle(carry, state, c, run_ahead, timings, trainer=trainer, solver=solver):
+        def cycle(carry, c, timings, trainer=trainer, solver=solver):
             tally = mfs.Tally.zeros(1)
             if trainer.mfs is None:
                 carry, chunk = trainer.rollout_chunk(carry, acting)
             else:
-                carry, state, chunk, tally = mfs.run_cycle(
-                    trainer.mfs, solver, carry, state, c, run_ahead, acting, None, tally,
-                    timings)
+                carry, chunk, tally = mfs.run_cycle(trainer.mfs, solver, carry, c, acting, None,
+                                                    tally, timings)
             trainer.cycle_metrics(chunk)
             carry = trainer.store_chunk(carry, chunk)
             carry, _ = trainer.update_k(carry)
             jax.block_until_ready(carry)
-            return carry, state, tally
+            return carry, tally
 
-        def init(trainer=trainer):
-            carry = trainer.init(seed_keys(TrainConfig()))
-            return carry, (trainer.mfs.init(carry) if trainer.mfs else None)
-
+        init = lambda trainer=trainer: trainer.init(seed_keys(TrainConfig()))
         runners[method] = (init, cycle, solver)
     return runners
 
@@ -77,18 +72,16 @@ def cycle_runners(num_envs: int, mfs_cfg: mfs.MFSConfig):
 def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
             quiet: bool) -> dict:
     runners = cycle_runners(num_envs, mfs_cfg)
-    states = {method: init() for method, (init, _, _) in runners.items()}
+    carries = {method: init() for method, (init, _, _) in runners.items()}
     seconds = {method: [] for method in runners}
     per_cycle, timings_all = [], Counter()
     total = warmup + cycles
     for c in range(total):
         for method, (_, cycle, _) in runners.items():
-            carry, state = states[method]
             timings = Counter()
             started = time.perf_counter()
-            carry, state, tally = cycle(carry, state, c, c < total - 1, timings)
+            carries[method], tally = cycle(carries[method], c, timings)
             elapsed = time.perf_counter() - started
-            states[method] = (carry, state)
             if c < warmup:
                 continue
             seconds[method].append(elapsed)
@@ -99,7 +92,7 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
                     "puzzles_found": int(tally.puzzles_found[0]),
                     "puzzles_solved": int(tally.puzzles_solved[0]),
                     "lf_samples": int(tally.lf_samples[0]), "rewinds": int(tally.rewinds[0]),
-                    "drain": c == total - 1, **{k: float(v) for k, v in timings.items()}})
+                    **{k: float(v) for k, v in timings.items()}})
         if not quiet:
             print(f"  E={num_envs} cycle {c}{' (warm-up)' if c < warmup else ''}: "
                   + ", ".join(f"{m} {s[-1]:.3f} s" for m, s in seconds.items() if s

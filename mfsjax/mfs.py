@@ -18,8 +18,9 @@ the replay buffer at the rewind instead). A cycle is one episode of every enviro
 (steps_per_cycle = max_steps) and stores exactly steps_per_cycle transitions per environment
 when all have finished it. An environment done early runs ahead into its next episode (the
 buffer holds two episodes), so at large E a cycle lasts about as long as the average
-environment needs rather than the slowest; the last cycle of an epoch drains (no running
-ahead), so the checkpoint after it holds no half-done episode.
+environment needs rather than the slowest. The rollout's state (`MFSState`: episode buffers,
+history, plans) is the TrainCarry's `explore` field, so checkpoints hold it and a resumed run
+continues exactly.
 
 Counting: every HF step simulated is an HF sample (the ones a rewind discards included: they
 cost simulator time too); every LF step a search spends, successful or not, is an LF sample.
@@ -175,7 +176,7 @@ class MFSState:
     episodes: Episodes
     history: History  # (E, T_H + 1, ...) the last T_H + 1 states of each environment
     plans: PlanBuffer  # (E, H, n, 2) each environment's plans
-    episode: Array  # (E,) int32 episodes finished this epoch: the one it works on
+    episode: Array  # (E,) int32 episodes finished since the run began: the one it works on
     floor: Array  # (E,) int32 the last rewind's t_start: earlier history slots are stale
     window_end: Array  # (E,) int32 crashes at steps <= this start no search (-1: none)
     paused: Array  # (E,) bool waiting for the host on a puzzle
@@ -214,13 +215,13 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
     """
     cfg, T, E = env.cfg, env.cfg.max_steps, num_envs
     n = cfg.n_vehicles
-    horizon = 1 if expert_act else mfs_cfg.plan_horizon(T)
+    horizon = mfs_cfg.plan_horizon(T)  # the expert leaves the actions unused
     traces = Counter() if traces is None else traces
     envs = jnp.arange(E)
 
     def init(carry: TrainCarry) -> MFSState:
-        """An epoch's start. An environment left at the time limit by the last epoch counts as
-        in episode -1, so its first step resets it into episode 0."""
+        """The state for carry's environments, in episode 0 (an environment at the time limit
+        counts as in episode -1, so that its first step resets it into episode 0)."""
         traces["init"] += 1
         env_state, obs = carry.env_state, carry.obs
         zeros = lambda *shape, dtype=jnp.float32: jnp.zeros((2,) + shape, dtype)
@@ -313,9 +314,10 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         done = status(state, env_state, cycle, limit)[2]
         return Report(paused=state.paused, complete=jnp.all(done), steps=count)
 
-    def resolve(carry: TrainCarry, state: MFSState, decisions: Decisions):
+    def resolve(carry: TrainCarry, decisions: Decisions) -> TrainCarry:
         """Rewind where decided (restore S_t_start, reset the plans), unpause everyone."""
         traces["resolve"] += 1
+        state = carry.explore
         rewind = decisions.rewind & state.paused
         puzzle = state.puzzle
         half = state.episode % 2
@@ -337,12 +339,13 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
             floor=jnp.where(rewind, puzzle.t_start, state.floor),
             window_end=jnp.where(window, puzzle.t, state.window_end),
             paused=jnp.zeros_like(state.paused))
-        return carry, state
+        return carry.replace(explore=state)
 
-    def finish(carry: TrainCarry, state: MFSState, cycle):
-        """-> carry, state, the cycle's episode of every environment as a Chunk (T, E, ...)
-        to store, and (HF steps simulated since the last finish, planned transitions in it)."""
+    def finish(carry: TrainCarry, cycle):
+        """-> carry, the cycle's episode of every environment as a Chunk (T, E, ...) to store,
+        and (HF steps simulated since the last finish, planned transitions in the episode)."""
         traces["finish"] += 1
+        state = carry.explore
         ep = jax.tree.map(lambda x: x[cycle % 2], state.episodes)
         t = jnp.broadcast_to(jnp.arange(T, dtype=jnp.int32)[:, None], (T, E))
         transitions = Transition(obs=ep.obs[:T], action=ep.action, reward=ep.reward,
@@ -351,8 +354,8 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
                       arrived=ep.arrived, shaping=ep.shaping, truncated=t == T - 1,
                       finite=state.finite)
         counts = (state.hf_steps, jnp.sum(ep.from_plan, dtype=jnp.int32))
-        return (carry.replace(env_steps=carry.env_steps + T), state.replace(hf_steps=jnp.int32(0)),
-                chunk, counts)
+        return (carry.replace(env_steps=carry.env_steps + T,
+                              explore=state.replace(hf_steps=jnp.int32(0))), chunk, counts)
 
     return SeedRollout(init=init, go_on=go_on, step=step, report=report, resolve=resolve,
                        finish=finish)
@@ -365,8 +368,8 @@ class SeedRollout(NamedTuple):
     go_on: Callable  # loop, cycle, limit -> () bool
     step: Callable  # loop, ExploreParams, cycle, limit, expert_params -> loop
     report: Callable  # loop, cycle, limit -> Report
-    resolve: Callable  # carry, state, Decisions -> carry, state
-    finish: Callable  # carry, state, cycle -> carry, state, Chunk, counts
+    resolve: Callable  # carry, Decisions -> carry
+    finish: Callable  # carry, cycle -> carry, Chunk, counts
 
 
 def _keep_dropped(buffer, state: MFSState, rewind, t_h: int):
@@ -447,10 +450,11 @@ class Solver:
 class MFS(NamedTuple):
     """The compiled, seed-vmapped MFS rollout of one configuration, and its host side."""
 
+    seed: SeedRollout  # the per-seed functions (TrainCarry.explore comes from seed.init)
     init: Callable  # carry -> MFSState (S, ...)
-    chunk: Callable  # carry, state, cycle, run_ahead, uniform, expert -> carry, state, Report
-    resolve: Callable  # carry, state, Decisions (S, E, ...) -> carry, state
-    finish: Callable  # carry, state, cycle -> carry, state, Chunk (S, T, E, ...), counts
+    chunk: Callable  # carry, cycle, uniform, expert -> carry, Report (S, ...)
+    resolve: Callable  # carry, Decisions (S, E, ...) -> carry
+    finish: Callable  # carry, cycle -> carry, Chunk (S, T, E, ...), counts
     mfs_cfg: MFSConfig
     expert: bool
     horizon: int  # plan horizon H
@@ -469,30 +473,30 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
     traces = Counter()
     seed = make_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
                         traces)
-    horizon = 1 if expert else mfs_cfg.plan_horizon(env.cfg.max_steps)
+    horizon = mfs_cfg.plan_horizon(env.cfg.max_steps)
 
-    def chunk(carry: TrainCarry, state: MFSState, cycle, run_ahead, uniform, expert_params):
+    def chunk(carry: TrainCarry, cycle, uniform, expert_params):
         """Up to chunk_steps steps of every seed; a seed stops early when its cycle is
         complete or nothing of it can step."""
         traces["chunk"] += 1
-        limit = cycle + run_ahead.astype(jnp.int32)
+        limit = cycle + int(mfs_cfg.run_ahead)
         params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
         seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
         loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
-                state)
+                carry.explore)
         loop = jax.lax.while_loop(
             lambda loop: jnp.any(seeds(seed.go_on, None, None)(loop, cycle, limit)),
             lambda loop: seeds(seed.step, ExploreParams(0, None), None, None, None)(
                 loop, params, cycle, limit, expert_params), loop)
         _, env_state, obs, key, state = loop
-        return (carry.replace(env_state=env_state, obs=obs, key=key), state,
+        return (carry.replace(env_state=env_state, obs=obs, key=key, explore=state),
                 seeds(seed.report, None, None)(loop, cycle, limit))
 
     return MFS(
-        init=jax.jit(jax.vmap(seed.init)),
-        chunk=jax.jit(chunk, donate_argnums=(0, 1)),
-        resolve=jax.jit(jax.vmap(seed.resolve), donate_argnums=(0, 1)),
-        finish=jax.jit(jax.vmap(seed.finish, in_axes=(0, 0, None)), donate_argnums=(0, 1)),
+        seed=seed, init=jax.jit(jax.vmap(seed.init)),
+        chunk=jax.jit(chunk, donate_argnums=0),
+        resolve=jax.jit(jax.vmap(seed.resolve), donate_argnums=0),
+        finish=jax.jit(jax.vmap(seed.finish, in_axes=(0, None)), donate_argnums=0),
         mfs_cfg=mfs_cfg, expert=expert, horizon=horizon, traces=traces)
 
 
@@ -530,40 +534,40 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
     return Decisions(rewind=rewind, plan_action=action, plan_length=length), counts
 
 
-def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, state: MFSState, cycle: int,
-              run_ahead: bool, uniform, expert_params, tally: Tally,
-              timings: Counter | None = None):
-    """One cycle: chunks until every environment has finished the cycle's episode, the host
-    deciding each chunk's puzzles. -> carry, state, Chunk (S, T, E, ...), tally.
+def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, uniform,
+              expert_params, tally: Tally, timings: Counter | None = None):
+    """Cycle `cycle` (counted from carry.explore's init): chunks until every environment has
+    finished that episode, the host deciding each chunk's puzzles. -> carry, Chunk
+    (S, T, E, ...), tally.
 
     timings, when given, accumulates seconds spent rolling out ("rollout": chunk calls until
     their flags are back), deciding ("search") and rewinding ("resolve", dispatch only), and
     counts "chunks" and lockstep "steps" (of the first seed).
     """
-    cycle_arg, ahead = jnp.int32(cycle), jnp.asarray(run_ahead)
+    cycle_arg = jnp.int32(cycle)
     timings = Counter() if timings is None else timings
     clock = time.perf_counter
     while True:
         started = clock()
-        carry, state, report = mfs.chunk(carry, state, cycle_arg, ahead, uniform, expert_params)
+        carry, report = mfs.chunk(carry, cycle_arg, uniform, expert_params)
         paused, complete, steps = jax.device_get(report)
         timings["rollout"] += clock() - started
         timings["chunks"] += 1
         timings["steps"] += int(steps[0])
         if paused.any():
             started = clock()
-            decisions, counts = decide(mfs, solver, paused, jax.device_get(state.puzzle),
+            decisions, counts = decide(mfs, solver, paused, jax.device_get(carry.explore.puzzle),
                                        mfs.mfs_cfg.expert_horizon)
             tally = tally.add(**counts)
             timings["search"] += clock() - started
             started = clock()
-            carry, state = mfs.resolve(carry, state, decisions)
+            carry = mfs.resolve(carry, decisions)
             timings["resolve"] += clock() - started
         if complete.all():
             break
-    carry, state, chunk, counts = mfs.finish(carry, state, cycle_arg)
+    carry, chunk, counts = mfs.finish(carry, cycle_arg)
     hf, planned = jax.device_get(counts)
-    return carry, state, chunk, tally.add(hf_samples=hf, plan_transitions=planned)
+    return carry, chunk, tally.add(hf_samples=hf, plan_transitions=planned)
 
 
 def load_expert(path: str, template):

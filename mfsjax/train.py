@@ -113,7 +113,8 @@ class TrainCarry:
     env_state: EnvState  # (E, ...) the environments
     obs: Array  # (E, n, obs_dim) their current observations
     key: Array  # (2,) uint32 the run's PRNG key
-    env_steps: Array  # () int32 steps taken by each environment; HF samples = E * env_steps
+    env_steps: Array  # () int32 steps stored per environment (sac: every HF step taken)
+    explore: Any = None  # methods mfs and expert: the MFS rollout's state (mfsjax.mfs.MFSState)
 
 
 class Chunk(NamedTuple):
@@ -257,7 +258,8 @@ def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
         agent=jax.tree.map(lambda _: by_seed, carry.agent),
         buffer=jax.tree.map(lambda _: by_seed, carry.buffer),
         env_state=jax.tree.map(lambda _: by_env, carry.env_state),
-        obs=by_env, key=by_seed, env_steps=by_seed)
+        obs=by_env, key=by_seed, env_steps=by_seed,
+        explore=jax.tree.map(lambda _: by_seed, carry.explore))
 
 
 def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
@@ -271,12 +273,15 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
     mesh = make_mesh(train_cfg.seeds, train_cfg.num_envs, devices)
     num_envs, n = train_cfg.num_envs, sim_cfg.n_vehicles
 
+    explorer = _make_mfs(train_cfg, env, sac, mfs_cfg)
+
     def init_one(key) -> TrainCarry:
         key, k_agent, k_env = jax.random.split(key, 3)
         obs, env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
-        return TrainCarry(agent=sac.init(k_agent),
-                          buffer=buffer_init(sac_cfg.buffer_size, env.obs_dim, env.action_dim),
-                          env_state=env_state, obs=obs, key=key, env_steps=jnp.int32(0))
+        carry = TrainCarry(agent=sac.init(k_agent),
+                           buffer=buffer_init(sac_cfg.buffer_size, env.obs_dim, env.action_dim),
+                           env_state=env_state, obs=obs, key=key, env_steps=jnp.int32(0))
+        return carry.replace(explore=explorer.seed.init(carry)) if explorer else carry
 
     def rollout_one(carry: TrainCarry, uniform):
         params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
@@ -327,7 +332,7 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
                         carry_out=False, in_axes=(0, None)),
         cycle_metrics=seeded(cycle_metrics_one, carry_out=False),
         shard=lambda carry: jax.device_put(carry, sharding),
-        mesh=mesh, mfs=_make_mfs(train_cfg, env, sac, mfs_cfg))
+        mesh=mesh, mfs=explorer)
 
 
 def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC, mfs_cfg):
@@ -446,8 +451,6 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     try:
         for epoch in range(start_epoch + 1, last_epoch + 1):
             cycle_records, update_records = [], []
-            if trainer.mfs is not None:
-                explore_state = trainer.mfs.init(carry)
             for cycle in range((epoch - 1) * train_cfg.eval_every, epoch * train_cfg.eval_every):
                 first_step = cycle * train_cfg.steps_per_cycle
                 uniform = jnp.asarray(first_step < sac_cfg.warmup_steps)
@@ -455,11 +458,8 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
                     carry, chunk = trainer.rollout_chunk(carry, uniform)
                     tally = tally.add(hf_samples=train_cfg.steps_per_cycle * train_cfg.num_envs)
                 else:
-                    in_epoch = cycle % train_cfg.eval_every
-                    run_ahead = mfs_cfg.run_ahead and in_epoch < train_cfg.eval_every - 1
-                    carry, explore_state, chunk, tally = mfs.run_cycle(
-                        trainer.mfs, solver, carry, explore_state, in_epoch, run_ahead, uniform,
-                        expert, tally)
+                    carry, chunk, tally = mfs.run_cycle(trainer.mfs, solver, carry, cycle,
+                                                        uniform, expert, tally)
                 raise_if_nonfinite_actions(chunk, cycle)
                 cycle_records.append(trainer.cycle_metrics(chunk))
                 carry = trainer.store_chunk(carry, chunk)

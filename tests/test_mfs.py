@@ -69,10 +69,10 @@ def planted():
         env_state=EnvState(sim=jax.tree.map(batch, PLANT), t=batch(0)),
         obs=batch(sim.observe(PLANT, HF)), key=jax.random.PRNGKey(0)[None],
         env_steps=jnp.zeros(1, jnp.int32))
-    state = rollout.init(carry)
-    carry, state, chunk, tally = run_cycle(rollout, Solver(HF, rollout.mfs_cfg), carry, state,
-                                           0, False, jnp.asarray(False), None, Tally.zeros(1))
-    return carry, state, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
+    carry = carry.replace(explore=rollout.init(carry))
+    carry, chunk, tally = run_cycle(rollout, Solver(HF, rollout.mfs_cfg), carry, 0,
+                                    jnp.asarray(False), None, Tally.zeros(1))
+    return carry, carry.explore, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
 
 
 def test_a_planted_puzzle_is_detected_rewound_solved_and_both_vehicles_arrive(planted):
@@ -152,6 +152,10 @@ def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
                 found[s], solved[s], lf[s] = found[s] + 1, solved[s] + plan.success, \
                     lf[s] + plan.lf_steps
     assert found.sum() > 0 and solved.sum() > 0  # the run has puzzles to count
+    # environments that ran ahead into the next cycle's episode: its steps so far
+    ahead = ((np.asarray(carry.explore.episode) == TRAIN.cycles)
+             * np.asarray(carry.env_state.t)).sum(axis=1)
+    hf += ahead
     assert results["final_hf_samples_per_seed"] == (stored + hf).tolist()
     assert results["final_lf_samples_per_seed"] == lf.tolist()
     assert results["final_puzzles_found_per_seed"] == found.tolist()
@@ -202,10 +206,23 @@ def test_the_mfs_run_is_deterministic_for_a_seed(reference, trainer):
     assert other["scores"] != results["scores"]
 
 
+def test_an_interrupted_mfs_run_resumes_exactly(reference, trainer, tmp_path):
+    results, carry, _, _ = reference
+    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False, trainer=trainer,
+          mfs_cfg=MFS_CFG)
+    resumed, carry_resumed = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True,
+                                   progress=False, trainer=trainer, mfs_cfg=MFS_CFG)
+    for key in ("scores", "hf_samples", "lf_samples", "puzzles_found", "final_hf_samples_per_seed"):
+        assert resumed[key] == results[key], key
+    jax.tree.map(np.testing.assert_array_equal, carry_resumed, carry)
+
+
 def test_no_recompiles_across_chunks_cycles_and_runs(reference, trainer):
     _, _, decisions, _ = reference
     assert len(decisions) >= 2  # several chunks with puzzles, each followed by a resolve
-    assert dict(trainer.mfs.traces) == {"init": 1, "chunk": 1, "resolve": 1, "finish": 1}
+    traces = trainer.mfs.traces  # after three runs of several cycles of several chunks each
+    assert {name: traces[name] for name in ("chunk", "resolve", "finish")} == {
+        "chunk": 1, "resolve": 1, "finish": 1}
 
 
 def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference, trainer):
@@ -228,13 +245,12 @@ def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference,
     assert sum(out["final_puzzles_found_per_seed"]) > 0
     assert out["lf_samples"][-1] == 0 and sum(out["final_puzzles_solved_per_seed"]) == 0
     # more cycles by hand: every planned action is the expert's mean action
-    state = rollout.init(expert_carry)
+    expert_carry = expert_carry.replace(explore=rollout.init(expert_carry))
     tally = Tally.zeros(TRAIN.seeds)
     for cycle in range(4):
-        expert_carry, state, chunk, tally = run_cycle(
-            rollout, None, expert_carry, state, cycle, False, jnp.asarray(False), expert_params,
-            tally)
-        planned = np.asarray(state.episodes.from_plan[:, cycle % 2])  # (S, T, E, n)
+        expert_carry, chunk, tally = run_cycle(rollout, None, expert_carry, cycle,
+                                               jnp.asarray(False), expert_params, tally)
+        planned = np.asarray(expert_carry.explore.episodes.from_plan[:, cycle % 2])  # (S, T, E, n)
         obs = np.asarray(chunk.transitions.obs)[planned]
         np.testing.assert_allclose(np.asarray(chunk.transitions.action)[planned],
                                    trainer.sac.act_mean(expert_params, obs), atol=1e-5)
