@@ -4,7 +4,7 @@ plans installed, rollouts continued; and the `expert` method, where a saved trai
 replaces the DFS for the dep vehicles.
 
 The device rolls out in chunks of at most `chunk_steps` HF steps (one compiled
-`lax.while_loop` over E environments, seeds vmapped). An environment whose crash starts a
+`lax.while_loop` stepping E environments of every seed). An environment whose crash starts a
 search pauses there; between chunks the host fetches the pause flags (and, only when some are
 set, the paused environments' puzzles), solves the puzzles (in a process pool when a chunk has
 many), and one compiled `resolve` rewinds the environments whose search succeeded and installs
@@ -16,9 +16,9 @@ rewind to t_start re-simulates and overwrites slots t_start.. : Algorithm 1's dr
 transitions after t_start comes for free (`keep_crash_transitions` stores the dropped ones in
 the replay buffer at the rewind instead). A cycle is one episode of every environment
 (steps_per_cycle = max_steps) and stores exactly steps_per_cycle transitions per environment
-when all have finished it. An environment done early runs ahead into its next episode (the
-buffer holds two episodes), so at large E a cycle lasts about as long as the average
-environment needs rather than the slowest. The rollout's state (`MFSState`: episode buffers,
+when all have finished it. An environment done early runs ahead into its next episodes (up
+to `run_ahead` of them; the buffer holds run_ahead + 1 episodes), so at large E a cycle lasts
+about as long as the average environment needs rather than the slowest. The rollout's state (`MFSState`: episode buffers,
 history, plans) is the TrainCarry's `explore` field, so checkpoints hold it and a resumed run
 continues exactly.
 
@@ -76,8 +76,8 @@ class MFSConfig:
     Figure 5's six actions; n_actions=3 and drop_undo=True are the authors' code).
     search_once_per_window: after a rewind for a crash at episode step t, crashes at steps
     <= t of that episode start no search (as the authors' code). workers: processes solving
-    the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU, 0:
-    always in this process). expert_path: an actor saved by a previous run (its run
+    the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU but
+    one, which the device rollout keeps busy; 0 or 1: in this process). expert_path: an actor saved by a previous run (its run
     directory's actor.msgpack), required by method=expert; its dep vehicles then follow the
     expert's mean action for expert_horizon steps after the rewind, or until they arrive or
     crash (100: the longest plan a DFS with the default t_max can return).
@@ -87,7 +87,7 @@ class MFSConfig:
     t_h: int = T_H  # back steps: t_start = t - t_h
     keep_crash_transitions: bool = False  # store the transitions a rewind drops
     search_once_per_window: bool = True
-    run_ahead: bool = True  # environments done with the cycle's episode start the next one
+    run_ahead: int = 1  # episodes an environment may work ahead of the cycle's (0: it waits)
     t_multi: int = SearchConfig.t_multi
     t_max: int = SearchConfig.t_max
     n_actions: int = SearchConfig.n_actions
@@ -95,6 +95,7 @@ class MFSConfig:
     drop_undo: bool = SearchConfig.drop_undo
     prune_visited: bool = SearchConfig.prune_visited
     margin: float = SearchConfig.margin
+    overlap_search: bool = True  # decide a chunk's puzzles while the next chunk runs
     workers: int = -1
     parallel_min: int = 16
     expert_path: str = ""
@@ -102,11 +103,11 @@ class MFSConfig:
 
     def __post_init__(self) -> None:
         is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)
-        for name, low in (("chunk_steps", 1), ("t_h", 0), ("workers", -1), ("parallel_min", 1),
-                          ("expert_horizon", 1)):
+        for name, low in (("chunk_steps", 1), ("t_h", 0), ("run_ahead", 0), ("workers", -1),
+                          ("parallel_min", 1), ("expert_horizon", 1)):
             value = getattr(self, name)
             _require(is_int(value) and value >= low, name, value, f"an int >= {low}")
-        for name in ("keep_crash_transitions", "search_once_per_window", "run_ahead"):
+        for name in ("keep_crash_transitions", "search_once_per_window", "overlap_search"):
             _require(isinstance(getattr(self, name), bool), name, getattr(self, name),
                      "True or False")
         _require(isinstance(self.expert_path, str), "expert_path", self.expert_path,
@@ -157,21 +158,23 @@ def check_mfs(method: str, mfs_cfg: MFSConfig, steps_per_cycle: int, max_steps: 
 
 @struct.dataclass
 class Episodes:
-    """Two episodes of each environment; episode k writes half k % 2, step t at slot t."""
+    """K = run_ahead + 1 episodes of each environment: episode k writes row k % K, its step t
+    at slot t."""
 
-    obs: Array  # (2, T + 1, E, n, obs_dim) the observation on arriving at step t
-    action: Array  # (2, T, E, n, 2)
-    reward: Array  # (2, T, E, n)
-    shaping: Array  # (2, T, E, n) the progress part of the reward
-    crashed: Array  # (2, T, E, n) bool
-    arrived: Array  # (2, T, E, n) bool
-    from_plan: Array  # (2, T, E, n) bool: the action was the expert's (plan or policy)
-    sim: sim.SimState  # (2, T, E, n, ...) the state step t started from
+    obs: Array  # (K, T + 1, E, n, obs_dim) the observation on arriving at step t
+    action: Array  # (K, T, E, n, 2)
+    reward: Array  # (K, T, E, n)
+    shaping: Array  # (K, T, E, n) the progress part of the reward
+    crashed: Array  # (K, T, E, n) bool
+    arrived: Array  # (K, T, E, n) bool
+    from_plan: Array  # (K, T, E, n) bool: the action was the expert's (plan or policy)
+    sim: sim.SimState  # (K, T, E, n, ...) the state step t started from
 
 
 @struct.dataclass
 class MFSState:
-    """What the MFS rollout of one seed carries between chunks and cycles of an epoch."""
+    """What the MFS rollout of one seed carries between chunks and cycles (the TrainCarry's
+    `explore`)."""
 
     episodes: Episodes
     history: History  # (E, T_H + 1, ...) the last T_H + 1 states of each environment
@@ -188,6 +191,7 @@ class MFSState:
 class Decisions(NamedTuple):
     """The host's answer for the paused environments of one seed (leading (E,) axis)."""
 
+    decided: Array  # (E,) bool: the paused environments these decisions are for
     rewind: Array  # (E,) bool: go back to the puzzle's t_start and follow the new plans
     plan_action: Array  # (E, H, n, 2) the plans' actions (mfs; unused by expert)
     plan_length: Array  # (E, n) int32 steps of each vehicle's plan, 0 for no plan
@@ -214,7 +218,7 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
     the search). traces counts how often each function is traced (a recompile guard).
     """
     cfg, T, E = env.cfg, env.cfg.max_steps, num_envs
-    n = cfg.n_vehicles
+    n, K = cfg.n_vehicles, mfs_cfg.run_ahead + 1
     horizon = mfs_cfg.plan_horizon(T)  # the expert leaves the actions unused
     traces = Counter() if traces is None else traces
     envs = jnp.arange(E)
@@ -224,12 +228,12 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         counts as in episode -1, so that its first step resets it into episode 0)."""
         traces["init"] += 1
         env_state, obs = carry.env_state, carry.obs
-        zeros = lambda *shape, dtype=jnp.float32: jnp.zeros((2,) + shape, dtype)
+        zeros = lambda *shape, dtype=jnp.float32: jnp.zeros((K,) + shape, dtype)
         episodes = Episodes(
             obs=zeros(T + 1, *obs.shape).at[0, 0].set(obs), action=zeros(T, E, n, 2),
             reward=zeros(T, E, n), shaping=zeros(T, E, n), crashed=zeros(T, E, n, dtype=bool),
             arrived=zeros(T, E, n, dtype=bool), from_plan=zeros(T, E, n, dtype=bool),
-            sim=jax.tree.map(lambda x: jnp.zeros((2, T) + x.shape, x.dtype), env_state.sim))
+            sim=jax.tree.map(lambda x: jnp.zeros((K, T) + x.shape, x.dtype), env_state.sim))
         none = jnp.full((E,), -1, jnp.int32)
         puzzle = PuzzleFlags(found=jnp.zeros(E, bool), component=jnp.full((E, n), -1, jnp.int32),
                              t_start=none, t=none, pose=jnp.zeros((E, n, 3)),
@@ -273,9 +277,9 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         env_state = _pick(may_start, reset_state, env_state)
         obs = _pick(may_start, reset_obs, obs)
         episode = state.episode + may_start
-        half = episode % 2
+        row = episode % K
         ep = state.episodes
-        ep = ep.replace(obs=ep.obs.at[half, jnp.where(may_start, 0, T + 1), envs].set(
+        ep = ep.replace(obs=ep.obs.at[row, jnp.where(may_start, 0, T + 1), envs].set(
             reset_obs, mode="drop"))
         plans = state.plans.replace(active=state.plans.active & ~may_start[:, None])
         floor = jnp.where(may_start, 0, state.floor)
@@ -292,10 +296,10 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         search = running & flags.found & (t > window_end)
 
         slot = jnp.where(running, t, T)  # T and T + 1 are out of range: dropped
-        put = lambda buffer, value: buffer.at[half, slot, envs].set(value, mode="drop")
+        put = lambda buffer, value: buffer.at[row, slot, envs].set(value, mode="drop")
         ep = ep.replace(
-            obs=ep.obs.at[half, jnp.where(running, t + 1, T + 1), envs].set(next_obs,
-                                                                             mode="drop"),
+            obs=ep.obs.at[row, jnp.where(running, t + 1, T + 1), envs].set(next_obs,
+                                                                            mode="drop"),
             action=put(ep.action, action), reward=put(ep.reward, reward),
             shaping=put(ep.shaping, info["shaping"]), crashed=put(ep.crashed, info["crashed"]),
             arrived=put(ep.arrived, info["arrived"]), from_plan=put(ep.from_plan, from_plan),
@@ -315,19 +319,19 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         return Report(paused=state.paused, complete=jnp.all(done), steps=count)
 
     def resolve(carry: TrainCarry, decisions: Decisions) -> TrainCarry:
-        """Rewind where decided (restore S_t_start, reset the plans), unpause everyone."""
+        """Rewind where decided so (restore S_t_start, reset the plans); unpause the decided."""
         traces["resolve"] += 1
         state = carry.explore
-        rewind = decisions.rewind & state.paused
+        rewind = decisions.rewind & decisions.decided & state.paused
         puzzle = state.puzzle
-        half = state.episode % 2
+        row = state.episode % K
         if mfs_cfg.keep_crash_transitions:
             carry = carry.replace(buffer=_keep_dropped(carry.buffer, state, rewind, mfs_cfg.t_h))
         start = EnvState(sim=sim.SimState(pose=puzzle.pose, target=puzzle.target,
                                           active=jnp.ones((E, n), bool)), t=puzzle.t_start)
         carry = carry.replace(
             env_state=_pick(rewind, start, carry.env_state),
-            obs=_pick(rewind, state.episodes.obs[half, puzzle.t_start, envs], carry.obs))
+            obs=_pick(rewind, state.episodes.obs[row, puzzle.t_start, envs], carry.obs))
         length = decisions.plan_length
         plans = PlanBuffer(action=decisions.plan_action, length=length,
                            step=jnp.zeros_like(length), active=length > 0)
@@ -338,7 +342,7 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
             plans=_pick(rewind, plans, state.plans),
             floor=jnp.where(rewind, puzzle.t_start, state.floor),
             window_end=jnp.where(window, puzzle.t, state.window_end),
-            paused=jnp.zeros_like(state.paused))
+            paused=state.paused & ~decisions.decided)
         return carry.replace(explore=state)
 
     def finish(carry: TrainCarry, cycle):
@@ -346,7 +350,7 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         and (HF steps simulated since the last finish, planned transitions in the episode)."""
         traces["finish"] += 1
         state = carry.explore
-        ep = jax.tree.map(lambda x: x[cycle % 2], state.episodes)
+        ep = jax.tree.map(lambda x: x[cycle % K], state.episodes)
         t = jnp.broadcast_to(jnp.arange(T, dtype=jnp.int32)[:, None], (T, E))
         transitions = Transition(obs=ep.obs[:T], action=ep.action, reward=ep.reward,
                                  next_obs=ep.obs[1:], terminated=jnp.zeros_like(ep.crashed))
@@ -378,11 +382,11 @@ def _keep_dropped(buffer, state: MFSState, rewind, t_h: int):
     ep, puzzle = state.episodes, state.puzzle
     E = rewind.shape[0]
     envs = jnp.arange(E)
-    half = state.episode % 2
+    row = state.episode % ep.action.shape[0]
     slot = puzzle.t_start[None, :] + jnp.arange(t_h + 1)[:, None]  # (t_h + 1, E)
     valid = rewind[None, :] & (slot <= puzzle.t[None, :])
     slot = jnp.minimum(slot, ep.action.shape[1] - 1)
-    at = lambda x, s: x[half[None, :], s, envs[None, :]]
+    at = lambda x, s: x[row[None, :], s, envs[None, :]]
     rows = Transition(obs=at(ep.obs, slot), action=at(ep.action, slot),
                       reward=at(ep.reward, slot), next_obs=at(ep.obs, slot + 1),
                       terminated=jnp.zeros_like(at(ep.crashed, slot)))
@@ -426,7 +430,7 @@ class Solver:
     def __init__(self, sim_cfg: sim.SimConfig, mfs_cfg: MFSConfig):
         self.lf = sim_cfg.lf()
         self.search = mfs_cfg.search()
-        self.workers = (os.cpu_count() or 1) if mfs_cfg.workers < 0 else mfs_cfg.workers
+        self.workers = (os.cpu_count() or 1) - 1 if mfs_cfg.workers < 0 else mfs_cfg.workers
         self.parallel_min = mfs_cfg.parallel_min
         self._pool = None
 
@@ -479,7 +483,7 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
         """Up to chunk_steps steps of every seed; a seed stops early when its cycle is
         complete or nothing of it can step."""
         traces["chunk"] += 1
-        limit = cycle + int(mfs_cfg.run_ahead)
+        limit = cycle + mfs_cfg.run_ahead
         params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
         seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
         loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
@@ -531,7 +535,8 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
     length[~rewind] = 0
     counts = {"puzzles_found": found, "puzzles_solved": solved, "lf_samples": lf,
               "rewinds": rewind.sum(axis=1)}
-    return Decisions(rewind=rewind, plan_action=action, plan_length=length), counts
+    return Decisions(decided=paused, rewind=rewind, plan_action=action,
+                     plan_length=length), counts
 
 
 def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, uniform,
@@ -540,29 +545,43 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
     finished that episode, the host deciding each chunk's puzzles. -> carry, Chunk
     (S, T, E, ...), tally.
 
-    timings, when given, accumulates seconds spent rolling out ("rollout": chunk calls until
-    their flags are back), deciding ("search") and rewinding ("resolve", dispatch only), and
-    counts "chunks" and lockstep "steps" (of the first seed).
+    With overlap_search the puzzles of a chunk are decided while the next chunk runs on the
+    device (its paused environments wait that chunk out), else before it starts.
+    timings, when given, accumulates seconds spent waiting for chunks ("rollout"), deciding
+    ("search") and dispatching rewinds ("resolve"), and counts "chunks" and lockstep "steps"
+    (of the first seed).
     """
     cycle_arg = jnp.int32(cycle)
     timings = Counter() if timings is None else timings
     clock = time.perf_counter
-    while True:
+    pending = None  # (paused (S, E), their puzzles) not decided yet
+
+    def settle(carry, pending, tally):
         started = clock()
+        decisions, counts = decide(mfs, solver, *pending, mfs.mfs_cfg.expert_horizon)
+        timings["search"] += clock() - started
+        started = clock()
+        carry = mfs.resolve(carry, decisions)
+        timings["resolve"] += clock() - started
+        return carry, tally.add(**counts)
+
+    while True:
         carry, report = mfs.chunk(carry, cycle_arg, uniform, expert_params)
+        decided = np.zeros(1, bool)
+        if pending is not None:  # the chunk is running meanwhile
+            carry, tally = settle(carry, pending, tally)
+            decided, pending = pending[0], None
+        started = clock()
         paused, complete, steps = jax.device_get(report)
         timings["rollout"] += clock() - started
         timings["chunks"] += 1
         timings["steps"] += int(steps[0])
-        if paused.any():
-            started = clock()
-            decisions, counts = decide(mfs, solver, paused, jax.device_get(carry.explore.puzzle),
-                                       mfs.mfs_cfg.expert_horizon)
-            tally = tally.add(**counts)
-            timings["search"] += clock() - started
-            started = clock()
-            carry = mfs.resolve(carry, decisions)
-            timings["resolve"] += clock() - started
+        new = paused & ~decided  # the chunk ended before the rewinds just queued
+        if new.any():
+            pending = (new, jax.device_get(carry.explore.puzzle))
+            if not mfs.mfs_cfg.overlap_search or complete.all():
+                carry, tally = settle(carry, pending, tally)
+                pending = None
         if complete.all():
             break
     carry, chunk, counts = mfs.finish(carry, cycle_arg)

@@ -152,9 +152,10 @@ def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
                 found[s], solved[s], lf[s] = found[s] + 1, solved[s] + plan.success, \
                     lf[s] + plan.lf_steps
     assert found.sum() > 0 and solved.sum() > 0  # the run has puzzles to count
-    # environments that ran ahead into the next cycle's episode: its steps so far
-    ahead = ((np.asarray(carry.explore.episode) == TRAIN.cycles)
-             * np.asarray(carry.env_state.t)).sum(axis=1)
+    # environments that ran ahead into later episodes: their steps so far
+    episode, t = np.asarray(carry.explore.episode), np.asarray(carry.env_state.t)
+    ahead = np.where(episode >= TRAIN.cycles, (episode - TRAIN.cycles) * SIM.max_steps + t,
+                     0).sum(axis=1)
     hf += ahead
     assert results["final_hf_samples_per_seed"] == (stored + hf).tolist()
     assert results["final_lf_samples_per_seed"] == lf.tolist()
@@ -250,7 +251,8 @@ def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference,
     for cycle in range(4):
         expert_carry, chunk, tally = run_cycle(rollout, None, expert_carry, cycle,
                                                jnp.asarray(False), expert_params, tally)
-        planned = np.asarray(expert_carry.explore.episodes.from_plan[:, cycle % 2])  # (S, T, E, n)
+        row = cycle % (cfg.run_ahead + 1)
+        planned = np.asarray(expert_carry.explore.episodes.from_plan[:, row])  # (S, T, E, n)
         obs = np.asarray(chunk.transitions.obs)[planned]
         np.testing.assert_allclose(np.asarray(chunk.transitions.action)[planned],
                                    trainer.sac.act_mean(expert_params, obs), atol=1e-5)
