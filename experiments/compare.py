@@ -1,7 +1,7 @@
 """The main job: a small mfs-vs-sac comparison that finishes in a few minutes on a CPU.
 
 `data_cost` (paper Fig. 10) at a size that learns quickly: 3 vehicles, 8 rays in an 8-wide
-observation block, 40-step episodes, 4 environments, 100 updates per cycle, 2 seeds, 40
+observation block, 40-step episodes, 4 environments, 100 updates per cycle, 2 seeds, 80
 cycles. These fields replace the run's `sim`, `train` and `agent` settings of the same
 meaning (`experiment=data_cost` is the paper's protocol on the `sim` preset instead). Leaves
 data_cost.png (score vs epoch, mean and std over seeds, with and without shaping),
@@ -23,7 +23,7 @@ class Config(data_cost.Config):
     name: str = "compare"
     methods: list[str] = field(default_factory=lambda: ["sac", "mfs"])
     seeds: int = 2
-    cycles: int = 40
+    cycles: int = 80
     resamples: int = 2000
     n_vehicles: int = 3
     n_laser: int = 8  # also the observation's laser block width

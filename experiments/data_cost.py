@@ -12,7 +12,8 @@ discarded HF steps count), and saving = 1 - hf_method / hf_sac. The 95% interval
 seeds of both methods with replacement (the threshold recomputed from the resampled SAC seeds);
 a resample in which the method never reaches the threshold has saving -inf, so a low bound
 of None means "does not reach it in at least 2.5% of resamples". The same is reported for the
-score without the shaping term.
+score without the shaping term, and for the score with stored instead of simulated HF samples
+(whole epochs: what the paper's "reduce the training process by 23.0%" counts).
 
 `python -m experiments.run experiment=data_cost` runs the paper's protocol; `experiment.seeds`,
 `experiment.cycles` and `experiment.methods` shrink it (they replace the top-level `seeds`,
@@ -38,7 +39,11 @@ from mfsjax.train import METHODS, check_compatible, plot_scores, train
 
 PAPER = {"sac_final_score": 224.3, "saving": {1.0: 0.230, 0.9: 0.221}, "threshold_90": 201.9,
          "lf_samples": 1936.0, "hf_samples": 100_000, "lf_cost_share_ratio36": 5.4e-4}
-SCORE_KINDS = {"score": "scores", "score_unshaped": "scores_unshaped"}  # -> results key
+SAVING_KINDS = {  # kind -> (the score in a run's results, the HF count: simulated or stored)
+    "score": ("scores", "hf_samples_by_seed"),
+    "score_unshaped": ("scores_unshaped", "hf_samples_by_seed"),
+    "score, stored samples": ("scores", "stored_by_seed"),  # epochs, as the paper counts
+}
 
 
 @dataclass
@@ -174,16 +179,18 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
             "wall_time_s": result["wall_time_s"],
             "epochs": result["epochs"], "scores": result["scores"],
             "scores_unshaped": result["scores_unshaped"], "hf_samples_by_epoch": hf.tolist()}
+    per_epoch = base.eval_every * base.steps_per_cycle * base.num_envs
+    stored = lambda run: np.outer(run["epochs"], np.ones(len(run["seeds"]))) * per_epoch
     savings = {}
     if "sac" in runs:
-        sac = runs["sac"]
+        counted = {m: {**run, "stored_by_seed": stored(run)} for m, run in runs.items()}
+        sac = counted["sac"]
         for method in (m for m in runs if m != "sac"):
+            run = counted[method]
             savings[method] = {
-                kind: [bootstrap_saving(sac[key], sac["hf_samples_by_seed"],
-                                        runs[method][key], runs[method]["hf_samples_by_seed"],
-                                        f, exp.resamples,
+                kind: [bootstrap_saving(sac[key], sac[hf], run[key], run[hf], f, exp.resamples,
                                         exp.confidence) for f in exp.fractions]
-                for kind, key in SCORE_KINDS.items()}
+                for kind, (key, hf) in SAVING_KINDS.items()}
     first = next(iter(runs.values()))
     return {"methods": methods, "savings": savings, "naive": first["naive"],
             "protocol": {"seeds": base.seeds, "cycles": base.cycles,

@@ -12,7 +12,8 @@ scenes; the gap is each level's score at 128 minus the 128-trained policy's.
 
 `python -m experiments.run experiment=fidelity_cost` runs the paper's protocol (8 seeds, 1000
 cycles, E = 1); `experiment.seeds`, `experiment.cycles` and `experiment.levels` shrink it (they
-replace the top-level `seeds` and `train.cycles`).
+replace the top-level `seeds` and `train.cycles`); `experiment.train=false` times the simulator
+alone. Timings suffer from other load on the machine: results.json records the load average.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ class Config(ExperimentConfig):
     cycles: int = 1000
     episodes: int = 100  # naive episodes timed per fidelity (paper: 100)
     numpy_episodes: int = 100  # of them, how many the NumPy loop times (scaled to episodes)
-    repeats: int = 3  # JAX timing: median of this many
+    repeats: int = 11  # JAX timing: median of this many (one 100-episode pass is ~0.05 s)
+    train: bool = True  # false: the cost part alone (e.g. again on a quiet machine)
     plot: bool = True
 
 
@@ -99,7 +101,7 @@ def run(cfg, run_dir: Path) -> dict:
 
     hf_trainer = make_trainer(train_cfg, hf_cfg, sac_cfg)
     levels, runs = [], []
-    for n_laser in exp.levels:
+    for n_laser in exp.levels if exp.train else []:
         level_cfg = sim_cfg.replace(n_laser=n_laser)
         result, carry = train(train_cfg, level_cfg, sac_cfg, run_dir=run_dir / f"n_laser_{n_laser}",
                               trainer=hf_trainer if level_cfg == hf_cfg else None)
@@ -121,7 +123,7 @@ def run(cfg, run_dir: Path) -> dict:
         lv["gap_to_hf_trained"] = None if reference is None else lv["score_at_hf"] - reference
 
     results = {
-        "cost": cost, "levels": levels, "naive_at_hf": runs[0]["naive"],
+        "cost": cost, "levels": levels, "naive_at_hf": runs[0]["naive"] if runs else None,
         "protocol": {"seeds": train_cfg.seeds, "cycles": train_cfg.cycles,
                      "num_envs": train_cfg.num_envs, "n_vehicles": sim_cfg.n_vehicles,
                      "eval_n_laser": exp.eval_n_laser, "eval_episodes": train_cfg.eval_episodes},
@@ -130,10 +132,12 @@ def run(cfg, run_dir: Path) -> dict:
     }
     if exp.plot:
         results["plots"] = [str(plot_figure9(results, run_dir / "fidelity_cost.png"))]
-        plot_scores(runs, run_dir / "fidelity_cost_curves.png",
-                    title="SAC at each n_laser, evaluated at its own level")
-        results["plots"].append(str(run_dir / "fidelity_cost_curves.png"))
-    print(level_table(results))
+        if runs:
+            plot_scores(runs, run_dir / "fidelity_cost_curves.png",
+                        title="SAC at each n_laser, evaluated at its own level")
+            results["plots"].append(str(run_dir / "fidelity_cost_curves.png"))
+    if levels:
+        print(level_table(results))
     return results
 
 
@@ -194,7 +198,7 @@ def plot_figure9(results: dict, path: Path) -> Path:
     right.set_ylabel(f"score at n_laser = {results['protocol']['eval_n_laser']}",
                      color="tab:blue")
     handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
-    ax.legend(handles=handles, fontsize=8, loc="upper left")
+    ax.legend(handles=handles, fontsize=8, loc="center left")
     p = results["protocol"]
     ax.set_title(f"cost and HF score per fidelity ({p['seeds']} seeds, {p['cycles']} cycles)",
                  fontsize=10)

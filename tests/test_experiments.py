@@ -1,35 +1,60 @@
-"""The fidelity_cost and data_cost experiments end to end at a tiny size (through the runner's
-config), and the bootstrap of the HF saving on curves whose answer is known."""
+"""The fidelity_cost and data_cost experiments end to end at a tiny size through the runner,
+and the bootstrap of the HF saving on curves whose answer is known.
+
+The two runs are subprocesses of the runner sharing a fresh persistent JAX compilation cache:
+their trainers compile the same functions (data_cost's sac is fidelity_cost's 8-ray level),
+and compiling is most of their time.
+"""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hydra import compose, initialize
 
-from experiments import data_cost, fidelity_cost
+from experiments import data_cost
 from experiments.conf import register
 
-TINY = ["sim.n_vehicles=2", "sim.n_laser=8", "sim.max_steps=10", "agent.hidden=[16,16]",
-        "agent.batch_size=16", "agent.buffer_size=400", "agent.warmup_steps=10",
-        "train.eval_every=2", "train.steps_per_cycle=10", "train.updates_per_cycle=2",
-        "train.eval_episodes=2", "train.checkpoint_every=0", "mfs.workers=0"]
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["sim.n_vehicles=2", "sim.n_laser=8", "sim.max_steps=10", "agent.hidden=[16]",
+        "agent.layer_norm=false", "agent.batch_size=16", "agent.buffer_size=400",
+        "agent.warmup_steps=10", "train.eval_every=2", "train.steps_per_cycle=10",
+        "train.updates_per_cycle=2", "train.eval_episodes=2", "train.checkpoint_every=0",
+        "mfs.workers=0"]  # small networks compile faster
 
 
-def compose_run(experiment, overrides):
-    register()
-    with initialize(version_base=None, config_path=None):
-        return compose(config_name="run", overrides=[f"experiment={experiment}", *TINY,
-                                                     *overrides])
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """{experiment: (results, run directory, printed output)} of the two tiny runs."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jax_cache")),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+
+    def run(experiment, *overrides):
+        run_dir = tmp_path_factory.mktemp(experiment)
+        done = subprocess.run(
+            [sys.executable, "-m", "experiments.run", f"experiment={experiment}", *TINY,
+             *overrides, f"hydra.run.dir={run_dir}"], cwd=ROOT, env=env, capture_output=True,
+            text=True, timeout=600)
+        assert done.returncode == 0, done.stderr[-4000:]
+        return json.loads((run_dir / "results.json").read_text()), run_dir, done.stdout
+
+    return {
+        "fidelity_cost": run("fidelity_cost", "experiment.seeds=2", "experiment.cycles=2",
+                             "experiment.levels=[0,8]", "experiment.eval_n_laser=8",
+                             "experiment.episodes=2", "experiment.numpy_episodes=1",
+                             "experiment.repeats=1"),
+        "data_cost": run("data_cost", "experiment.seeds=2", "experiment.cycles=4",
+                         "experiment.resamples=50"),
+    }
 
 
-def test_fidelity_cost_small_run(tmp_path):
-    cfg = compose_run("fidelity_cost", [
-        "experiment.seeds=2", "experiment.cycles=2", "experiment.levels=[0,8]",
-        "experiment.eval_n_laser=8", "experiment.episodes=2", "experiment.numpy_episodes=1",
-        "experiment.repeats=1"])
-    results = fidelity_cost.run(cfg, tmp_path)
-    json.dumps(results)  # the runner writes it as results.json
+def test_fidelity_cost_small_run(runs):
+    results, run_dir, printed = runs["fidelity_cost"]
     cost = {(c["n_laser"], c["substeps"]): c for c in results["cost"]}
     assert set(cost) == {(0, 10), (8, 10), (0, 1)}  # the levels, and LF
     assert cost[(0, 10)]["jax_over_no_rays"] == 1.0
@@ -44,21 +69,13 @@ def test_fidelity_cost_small_run(tmp_path):
     # trained and evaluated at 8 rays: the evaluation at HF is the run's own final evaluation
     assert levels[8]["score_at_hf"] == pytest.approx(levels[8]["score_own_level"], abs=1e-4)
     assert len(levels[0]["score_at_hf_by_seed"]) == 2
-    assert all((tmp_path / name).stat().st_size > 0 for name in (
+    assert all((run_dir / name).stat().st_size > 0 for name in (
         "fidelity_cost.png", "fidelity_cost_curves.png"))
+    assert "score at 8" in printed and "paper / 0 rays" in printed
 
 
-@pytest.fixture(scope="module")
-def data_cost_run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("data_cost")
-    cfg = compose_run("data_cost", ["experiment.seeds=2", "experiment.cycles=4",
-                                    "experiment.resamples=50"])
-    return data_cost.run(cfg, run_dir), run_dir
-
-
-def test_data_cost_small_run(data_cost_run):
-    results, run_dir = data_cost_run
-    json.dumps(results)
+def test_data_cost_small_run(runs):
+    results, run_dir, printed = runs["data_cost"]
     methods = results["methods"]
     assert list(methods) == ["sac", "mfs", "expert"]
     for m in methods.values():
@@ -66,18 +83,24 @@ def test_data_cost_small_run(data_cost_run):
         assert m["hf_samples"] >= m["hf_samples_stored"] == 4 * 10
     assert methods["sac"]["hf_samples"] == 40 and methods["sac"]["lf_samples"] == 0
     assert methods["expert"]["lf_samples"] == 0  # the expert replaces the search
-    assert methods["mfs"]["lf_samples"] >= 0 and methods["mfs"]["puzzles_found"] >= \
-        methods["mfs"]["puzzles_solved"]
-    # the expert is the best mfs seed's actor
+    assert methods["mfs"]["puzzles_found"] >= methods["mfs"]["puzzles_solved"]
+    # the expert is the mfs seed with the best final score
     mfs_final = methods["mfs"]["final_score_by_seed"]
     assert methods["mfs"]["actor"]["seed"] == int(np.argmax(mfs_final))
     assert set(results["savings"]) == {"mfs", "expert"}
-    for kind in ("score", "score_unshaped"):
+    for kind in ("score", "score_unshaped", "score, stored samples"):
         assert [r["fraction"] for r in results["savings"]["mfs"][kind]] == [1.0, 0.9]
     assert results["paper"]["sac_final_score"] == 224.3
     assert all((run_dir / name).stat().st_size > 0 for name in (
         "data_cost.png", "data_cost_hf.png"))
     assert (run_dir / "mfs" / "actor.msgpack").is_file()
+    assert "saving [95% CI]" in printed
+
+
+def compose_run(experiment, overrides):
+    register()
+    with initialize(version_base=None, config_path=None):
+        return compose(config_name="run", overrides=[f"experiment={experiment}", *overrides])
 
 
 def test_data_cost_rejects_bad_settings(tmp_path):
