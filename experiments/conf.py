@@ -56,7 +56,7 @@ class RunConfig:
     agent: Any = MISSING
     experiment: Any = MISSING
     seed: int = 0
-    seeds: int = 2  # the main command trains seeds 0 and 1 together (SAC's spread is wide)
+    seeds: int = 2  # seeds trained together by experiment=train (SAC's spread is wide)
     method: str = "sac"
     resume: bool = False
     train: Any = field(default_factory=TrainNode)
