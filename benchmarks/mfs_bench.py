@@ -142,6 +142,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--chunk-steps", type=int, default=mfs.MFSConfig.chunk_steps)
     parser.add_argument("--workers", type=int, default=mfs.MFSConfig.workers)
     parser.add_argument("--run-ahead", type=int, default=mfs.MFSConfig.run_ahead)
+    parser.add_argument("--overlap-search", action=argparse.BooleanOptionalAction,
+                        default=mfs.MFSConfig.overlap_search)
     parser.add_argument("--quick", action="store_true", help="E = 1, 3 cycles")
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -149,7 +151,7 @@ def main(argv=None) -> dict:
     if args.quick:
         args.envs, args.cycles = [1], [3]
     mfs_cfg = mfs.MFSConfig(chunk_steps=args.chunk_steps, workers=args.workers,
-                            run_ahead=args.run_ahead)
+                            run_ahead=args.run_ahead, overlap_search=args.overlap_search)
     rows = []
     for i, num_envs in enumerate(args.envs):
         cycles = args.cycles[min(i, len(args.cycles) - 1)]
