@@ -3,7 +3,7 @@ puzzles detected, environments rewound to t_start, puzzles solved by the DFS on 
 plans installed, rollouts continued; and the `expert` method, where a saved trained policy
 replaces the DFS for the dep vehicles.
 
-The device rolls out in chunks of at most `chunk_steps` HF steps (one compiled
+The device rolls out in chunks of at most `MFSConfig.chunk_length` HF steps (one compiled
 `lax.while_loop` stepping E environments of every seed). An environment whose crash starts a
 search pauses there; between chunks the host fetches the pause flags (and, only when some are
 set, the paused environments' puzzles), solves the puzzles (in a process pool when a chunk has
@@ -83,7 +83,7 @@ class MFSConfig:
     crash (100: the longest plan a DFS with the default t_max can return).
     """
 
-    chunk_steps: int = 10  # HF steps per compiled chunk between visits of the host, at most
+    chunk_steps: int = 0  # HF steps per chunk at most; 0: see chunk_length
     t_h: int = T_H  # back steps: t_start = t - t_h
     keep_crash_transitions: bool = False  # store the transitions a rewind drops
     search_once_per_window: bool = True
@@ -103,7 +103,7 @@ class MFSConfig:
 
     def __post_init__(self) -> None:
         is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)
-        for name, low in (("chunk_steps", 1), ("t_h", 0), ("run_ahead", 0), ("workers", -1),
+        for name, low in (("chunk_steps", 0), ("t_h", 0), ("run_ahead", 0), ("workers", -1),
                           ("parallel_min", 1), ("expert_horizon", 1)):
             value = getattr(self, name)
             _require(is_int(value) and value >= low, name, value, f"an int >= {low}")
@@ -124,6 +124,12 @@ class MFSConfig:
     def search(self) -> SearchConfig:
         return SearchConfig(**{theirs: getattr(self, ours)
                                for ours, theirs in SEARCH_FIELDS.items()})
+
+    def chunk_length(self, num_envs: int, max_steps: int) -> int:
+        """chunk_steps, or by default a whole episode for one environment (its pause ends a
+        chunk anyway) and 5 steps for more (a paused environment idles until its chunk ends
+        and, with overlap_search, through the next one)."""
+        return self.chunk_steps or (max_steps if num_envs == 1 else 5)
 
     def plan_horizon(self, max_steps: int) -> int:
         """The longest plan kept: a plan spends t_multi LF steps per t_multi MDP steps, so it
@@ -219,6 +225,7 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
     """
     cfg, T, E = env.cfg, env.cfg.max_steps, num_envs
     n, K = cfg.n_vehicles, mfs_cfg.run_ahead + 1
+    chunk_steps = mfs_cfg.chunk_length(E, T)
     horizon = mfs_cfg.plan_horizon(T)  # the expert leaves the actions unused
     traces = Counter() if traces is None else traces
     envs = jnp.arange(E)
@@ -264,7 +271,7 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         some environment can step."""
         count, env_state, _, _, state = loop
         may_start, running, done = status(state, env_state, cycle, limit)
-        return (count < mfs_cfg.chunk_steps) & ~jnp.all(done) & jnp.any(may_start | running)
+        return (count < chunk_steps) & ~jnp.all(done) & jnp.any(may_start | running)
 
     def step(loop, params, cycle, limit, expert_params):
         """One HF step of every environment that may take one (the others stay frozen); a

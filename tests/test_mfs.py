@@ -25,7 +25,7 @@ SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
 SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
 TRAIN = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
                     updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
-MFS_CFG = MFSConfig(chunk_steps=5)
+MFS_CFG = MFSConfig()
 
 # the planted puzzle: two vehicles whose straight paths cross the origin at the same time
 T_PLANT = 40
@@ -58,10 +58,11 @@ class NoAgent:
 
 @pytest.fixture(scope="module")
 def planted():
-    """One cycle of one environment from the planted scene, crash transitions kept."""
+    """One cycle of one environment from the planted scene, crash transitions kept, each
+    chunk's puzzles decided before the next chunk (the other tests overlap the two)."""
     env = NavigationEnv(HF)
-    rollout = make_mfs(env, to_first_target, MFSConfig(keep_crash_transitions=True),
-                       num_envs=1)
+    rollout = make_mfs(env, to_first_target,
+                       MFSConfig(keep_crash_transitions=True, overlap_search=False), num_envs=1)
     batch = lambda x: jnp.asarray(x)[None, None]
     carry = TrainCarry(  # one seed, one environment
         agent=NoAgent(jnp.zeros(1)),
@@ -274,7 +275,7 @@ def test_expert_without_a_compatible_saved_policy_fails_naming_the_field(tmp_pat
 @pytest.mark.parametrize("make, message", [
     (lambda: MFSConfig(t_max=0), "MFSConfig.t_max=0 is invalid: allowed an int >= 1"),
     (lambda: MFSConfig(n_actions=4), "MFSConfig.n_actions=4 is invalid"),
-    (lambda: MFSConfig(chunk_steps=0), "MFSConfig.chunk_steps=0 is invalid"),
+    (lambda: MFSConfig(chunk_steps=-1), "MFSConfig.chunk_steps=-1 is invalid"),
     (lambda: make_trainer(TRAIN.replace(steps_per_cycle=10, cycles=4), SIM, SAC_CFG),
      "TrainConfig.steps_per_cycle=10 is invalid for method='mfs': allowed sim.max_steps"),
 ])
