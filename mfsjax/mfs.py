@@ -50,7 +50,7 @@ from mfsjax import sim
 from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.puzzle import (T_H, History, PlanBuffer, PuzzleFlags, SearchConfig, detect,
                            extract_puzzles, following, init_history, init_plans, mixed_action,
-                           record, solve)
+                           record, solve_many)
 from mfsjax.puzzle.mixer import advance
 from mfsjax.sac import SAC, Transition, buffer_add
 from mfsjax.train import Chunk, ExploreParams, TrainCarry
@@ -426,13 +426,14 @@ class Tally(NamedTuple):
                                 for name, value in counts.items()})
 
 
-def _solve_one(task):
-    pose, target, lf_cfg, search = task
-    return solve(pose, target, lf_cfg, **dataclasses.asdict(search))
+def _solve_batch(task):
+    puzzles, lf_cfg, search = task
+    return solve_many(puzzles, lf_cfg, **dataclasses.asdict(search))
 
 
 class Solver:
-    """Solves a chunk's puzzles: in this process for a handful, in a process pool for many."""
+    """Solves a chunk's puzzles as one lockstep batch (`solve_many`): in this process, or
+    split over a process pool when the chunk has at least parallel_min of them."""
 
     def __init__(self, sim_cfg: sim.SimConfig, mfs_cfg: MFSConfig):
         self.lf = sim_cfg.lf()
@@ -442,15 +443,15 @@ class Solver:
         self._pool = None
 
     def solve(self, puzzles) -> list:
-        tasks = [(p.pose, p.target, self.lf.replace(n_vehicles=len(p.dep)), self.search)
-                 for p in puzzles]
+        tasks = [(p.pose, p.target) for p in puzzles]
         if self.workers < 2 or len(tasks) < self.parallel_min:
-            return [_solve_one(task) for task in tasks]
+            return _solve_batch((tasks, self.lf, self.search))
         if self._pool is None:
             self._pool = ProcessPoolExecutor(self.workers,
                                              mp_context=multiprocessing.get_context("spawn"))
-        chunksize = max(1, math.ceil(len(tasks) / (4 * self.workers)))
-        return list(self._pool.map(_solve_one, tasks, chunksize=chunksize))
+        size = math.ceil(len(tasks) / self.workers)
+        parts = [(tasks[i:i + size], self.lf, self.search) for i in range(0, len(tasks), size)]
+        return [plan for plans in self._pool.map(_solve_batch, parts) for plan in plans]
 
     def close(self) -> None:
         if self._pool is not None:

@@ -15,7 +15,7 @@ from hypothesis import assume, given, settings, strategies as st
 from mfsjax import sim
 from mfsjax.puzzle import (ACTIONS, INVERSE, SearchConfig, action_index, child_state,
                            combined_actions, combined_order, crashes, expand, preference_queue,
-                           prior_action, solve)
+                           prior_action, solve, solve_many)
 from mfsjax.sim import SimConfig
 
 LF = SimConfig().lf()
@@ -241,6 +241,27 @@ def test_solve_matches_a_plain_reference_dfs(n, t_multi, t_max):
         if plan.success:
             np.testing.assert_array_equal(plan.actions, np.array(actions))
             assert plan.depth * t_multi == len(plan.actions)
+
+
+@pytest.mark.parametrize("options", [{}, {"t_multi": 3, "t_max": 400, "prune_visited": True},
+                                     {"n_actions": 3, "drop_undo": True, "horizon": 1}])
+def test_solve_many_answers_each_puzzle_as_solve_alone(options):
+    """A batch mixing 2, 3 and 4 vehicles (its nodes expanded together, group by group)."""
+    scenes = [(n, scene) for n in (2, 3, 4) for scene in random_scenes(n, 5, seed=30 + n)]
+    scenes.append((2, sim.to_numpy(sim.head_on_scene(lf(2)))))
+    batch = solve_many([(s.pose, s.target) for _, s in scenes], lf(6), **options)
+    for (n, scene), plan in zip(scenes, batch):
+        alone = solve(scene.pose, scene.target, lf(n), **options)
+        assert (plan.success, plan.lf_steps, plan.nodes, plan.depth) == (
+            alone.success, alone.lf_steps, alone.nodes, alone.depth)
+        np.testing.assert_array_equal(plan.actions, alone.actions)
+    assert any(plan.success for plan in batch) or options.get("horizon") == 1
+
+
+def test_solve_many_names_the_puzzle_with_a_bad_shape():
+    with pytest.raises(ValueError, match=r"puzzle 1: pose \(2, 3\) and target \(3, 2\)"):
+        solve_many([(np.zeros((2, 3)), np.zeros((2, 2))), (np.zeros((2, 3)), np.zeros((3, 2)))],
+                   lf(2))
 
 
 @pytest.mark.parametrize("n", [2, 3, 4])

@@ -6,15 +6,17 @@ from mfsjax.puzzle.actions import (ACTIONS, INVERSE, CombinedOrder, action_index
                                    prior_action, target_in_frame)
 from mfsjax.puzzle.detector import (T_H, History, Puzzle, PuzzleFlags, detect, extract_puzzles,
                                     init_history, record)
-from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand
+from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand, expand_many
 from mfsjax.puzzle.mixer import (PlanBuffer, advance, following, init_plans, install_plans,
                                  mixed_action)
-from mfsjax.puzzle.search import Plan, SearchConfig, SearchEdge, solve
+from mfsjax.puzzle.search import Plan, SearchConfig, SearchEdge, solve, solve_many
 
 __all__ = [
     "ACTIONS", "INVERSE", "T_H", "CombinedOrder", "Expansion", "History", "Plan", "PlanBuffer",
     "Puzzle", "PuzzleFlags", "SearchConfig", "SearchEdge", "action_index", "advance",
     "child_state", "combined_actions", "combined_order", "crashes", "detect", "expand",
+    "expand_many",
     "extract_puzzles", "following", "init_history", "init_plans", "install_plans",
-    "mixed_action", "preference_queue", "prior_action", "record", "solve", "target_in_frame",
+    "mixed_action", "preference_queue", "prior_action", "record", "solve", "solve_many",
+    "target_in_frame",
 ]

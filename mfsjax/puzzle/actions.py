@@ -53,7 +53,11 @@ def prior_action(pose, target, cfg: SimConfig) -> tuple[int, int]:
     left. Outside the circles this drives the arc towards the target; inside, the opposite
     manoeuvre makes room.
     """
-    x, y = target_in_frame(pose, target)
+    return _prior(*target_in_frame(pose, target), cfg)
+
+
+def _prior(x: float, y: float, cfg: SimConfig) -> tuple[int, int]:
+    """prior_action of a target at (x ahead, y left) in the vehicle's frame."""
     if abs(y) < cfg.reach_radius / 2:
         return (1 if x >= 0 else -1), 0
     rho = cfg.turning_radius
@@ -74,9 +78,8 @@ def preference_queue(pose, target, cfg: SimConfig, n_actions: int = 6) -> tuple[
     """One vehicle's actions (rows of ACTIONS) in order of preference, the prior first."""
     if n_actions not in ACTION_SETS:
         raise ValueError(f"n_actions={n_actions!r} is invalid: allowed one of {ACTION_SETS}")
-    speed, steer = prior_action(pose, target, cfg)
-    side = 1 if target_in_frame(pose, target)[1] >= 0 else -1
-    return _queue(speed, steer, side, n_actions)
+    x, y = target_in_frame(pose, target)
+    return _queue(*_prior(x, y, cfg), 1 if y >= 0 else -1, n_actions)
 
 
 def combined_actions(n: int, size: int) -> Iterator[tuple[int, ...]]:

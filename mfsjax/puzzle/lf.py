@@ -58,29 +58,53 @@ def expand(pose, target, vehicles, queue, cfg: SimConfig, t_multi: int,
     only within reach_radius - margin, a wall margin early, so a plan survives replay in
     float32; margin=0 is the simulator.
     """
-    vehicles = np.asarray(vehicles)
-    queue = np.asarray(queue)
-    forward, left, turn = (table[queue] for table in arc_table(cfg, t_multi))  # (k, A, S)
-    start = np.asarray(pose, dtype=np.float64)[vehicles][:, None, None, :]  # (k, 1, 1, 3)
-    aim = np.asarray(target, dtype=np.float64)[vehicles][:, None, None, :]
+    return expand_many([(pose, target, vehicles, queue)], cfg, t_multi, margin)[0]
+
+
+def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0) -> list:
+    """`expand` of many nodes, (pose, target, vehicles, queue) each, possibly of different
+    puzzles: the nodes with the same number of vehicles k are evaluated as one batch, element
+    by element the same arithmetic as one node alone."""
+    expansions = [None] * len(requests)
+    groups: dict[tuple, list[int]] = {}
+    for index, (_, _, vehicles, queue) in enumerate(requests):
+        groups.setdefault(np.shape(queue), []).append(index)
+    for indices in groups.values():
+        vehicles = [np.asarray(requests[i][2]) for i in indices]
+        queue = np.stack([np.asarray(requests[i][3]) for i in indices])  # (B, k, A)
+        start = np.stack([np.asarray(requests[i][0], dtype=np.float64)[v]
+                          for i, v in zip(indices, vehicles)])  # (B, k, 3)
+        aim = np.stack([np.asarray(requests[i][1], dtype=np.float64)[v]
+                        for i, v in zip(indices, vehicles)])  # (B, k, 2)
+        pose, arrived, wall, pair_crash = _expand_batch(start, aim, queue, cfg, t_multi, margin)
+        for b, i in enumerate(indices):
+            expansions[i] = Expansion(vehicles=vehicles[b], queue=queue[b], pose=pose[b],
+                                      arrived=arrived[b], wall=wall[b], pair_crash=pair_crash[b])
+    return expansions
+
+
+def _expand_batch(start, aim, queue, cfg: SimConfig, t_multi: int, margin: float):
+    """start (B, k, 3), aim (B, k, 2), queue (B, k, A) -> end poses (B, k, A, 3), arrived
+    (B, k, A), and per node the wall (k, A) and pair-crash lists of Expansion."""
+    forward, left, turn = (table[queue] for table in arc_table(cfg, t_multi))  # (B, k, A, S)
+    start, aim = start[:, :, None, None, :], aim[:, :, None, None, :]
     c, s = np.cos(start[..., 2]), np.sin(start[..., 2])
     x = start[..., 0] + forward * c - left * s
     y = start[..., 1] + forward * s + left * c
     reach = (aim[..., 0] - x) ** 2 + (aim[..., 1] - y) ** 2 < (cfg.reach_radius - margin) ** 2
     size = turn.shape[-1]
     arrived = reach.any(-1)
-    last = np.where(arrived, reach.argmax(-1), size - 1)  # (k, A) sub-step it stops at
-    presence = np.arange(size) <= last[..., None]
+    last = np.where(arrived, reach.argmax(-1), size - 1)[..., None]  # sub-step it stops at
+    presence = np.arange(size) <= last
     wall = np.zeros(queue.shape, dtype=bool)
     if cfg.walls:
         limit = cfg.arena_half_size - cfg.vehicle_radius - margin
         wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
-    k, a = np.ogrid[:queue.shape[0], :queue.shape[1]]
-    end = np.stack([x[k, a, last], y[k, a, last],
-                    dynamics.wrap_angle(start[..., 0, 2] + turn[k, a, last])], axis=-1)
-    return Expansion(vehicles=vehicles, queue=queue, pose=end, arrived=arrived,
-                     wall=wall.tolist(), pair_crash=_pair_crash(
-                         x, y, presence, (2 * cfg.vehicle_radius + margin) ** 2))
+    at_last = lambda a: np.take_along_axis(a, last, axis=-1)[..., 0]
+    end = np.stack([at_last(x), at_last(y),
+                    dynamics.wrap_angle(start[..., 0, 2] + at_last(turn))], axis=-1)
+    return end, arrived, wall.tolist(), _pair_crash(x, y, presence,
+                                                   (2 * cfg.vehicle_radius + margin) ** 2)
 
 
 @functools.cache
@@ -90,16 +114,17 @@ def _pairs(k: int):
 
 
 def _pair_crash(x, y, presence, threshold) -> list:
-    """x, y, presence (k, A, S) -> [(i, j, flat (A*A) list)] for i < j."""
-    k, size = presence.shape[:2]
+    """x, y, presence (B, k, A, S) -> per node [(i, j, flat (A*A) list)] for i < j."""
+    batch, k, size = presence.shape[:3]
     i, j, pairs = _pairs(k)
     if not pairs:
-        return []
-    dx = x[i][:, :, None] - x[j][:, None, :]  # (P, A, A, S)
-    dy = y[i][:, :, None] - y[j][:, None, :]
-    both = presence[i][:, :, None] & presence[j][:, None, :]
+        return [[] for _ in range(batch)]
+    dx = x[:, i][:, :, :, None] - x[:, j][:, :, None, :]  # (B, P, A, A, S)
+    dy = y[:, i][:, :, :, None] - y[:, j][:, :, None, :]
+    both = presence[:, i][:, :, :, None] & presence[:, j][:, :, None, :]
     meets = np.any((dx * dx + dy * dy < threshold) & both, axis=-1)
-    return [(a, b, m) for (a, b), m in zip(pairs, meets.reshape(len(i), size * size).tolist())]
+    return [[(a, b, m) for (a, b), m in zip(pairs, node)]
+            for node in meets.reshape(batch, len(i), size * size).tolist()]
 
 
 def crashes(expansion: Expansion, positions: tuple[int, ...]) -> bool:

@@ -19,7 +19,7 @@ import numpy as np
 
 from mfsjax.puzzle.actions import (ACTION_SETS, ACTIONS, INVERSE, combined_order,
                                    preference_queue)
-from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand
+from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand_many
 from mfsjax.sim.config import SimConfig
 
 
@@ -106,13 +106,51 @@ def solve(pose, target, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
     SimConfig (cfg.n_vehicles == n, usually `SimConfig(...).lf()`). options: the other
     fields of SearchConfig.
     """
-    search = SearchConfig(t_multi=t_multi, t_max=t_max, **options)
-    pose = np.asarray(pose, dtype=np.float64)
-    target = np.asarray(target, dtype=np.float64)
     n = cfg.n_vehicles
-    if pose.shape != (n, 3) or target.shape != (n, 2):
-        raise ValueError(f"pose {pose.shape} and target {target.shape}: allowed ({n}, 3) and "
-                         f"({n}, 2) for cfg.n_vehicles={n}")
+    if np.shape(pose) != (n, 3) or np.shape(target) != (n, 2):
+        raise ValueError(f"pose {np.shape(pose)} and target {np.shape(target)}: allowed "
+                         f"({n}, 3) and ({n}, 2) for cfg.n_vehicles={n}")
+    return solve_many([(pose, target)], cfg, t_multi, t_max, **options)[0]
+
+
+def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
+               **options) -> list[Plan]:
+    """`solve` of many puzzles, (pose (n, 3), target (n, 2)) each with its own n (cfg's
+    n_vehicles is ignored): the searches advance in lockstep, the nodes they expand in one
+    round simulated as one batch, so a chunk's hundreds of puzzles cost a few hundred NumPy
+    calls rather than one per node. Each search takes the same steps as alone."""
+    search = SearchConfig(t_multi=t_multi, t_max=t_max, **options)
+    plans: list[Plan | None] = [None] * len(puzzles)
+    searches, pending = {}, {}  # index -> its search; index -> its expansion request
+
+    def advance(index, expansion):
+        try:
+            pending[index] = searches[index].send(expansion)
+        except StopIteration as stop:
+            plans[index] = stop.value
+            pending.pop(index, None)
+
+    for index, (pose, target) in enumerate(puzzles):
+        pose = np.asarray(pose, dtype=np.float64)
+        target = np.asarray(target, dtype=np.float64)
+        if pose.ndim != 2 or pose.shape[1] != 3 or target.shape != (len(pose), 2):
+            raise ValueError(f"puzzle {index}: pose {pose.shape} and target {target.shape}: "
+                             f"allowed (n, 3) and (n, 2)")
+        searches[index] = _search(pose, target, cfg, search)
+        advance(index, None)
+    while pending:
+        requests = list(pending.items())
+        expansions = expand_many([request for _, request in requests], cfg, t_multi,
+                                 search.margin)
+        for (index, _), expansion in zip(requests, expansions):
+            advance(index, expansion)
+    return plans
+
+
+def _search(pose, target, cfg: SimConfig, search: SearchConfig):
+    """The search of one puzzle as a generator: it yields each node's expansion request
+    (pose, target, vehicles, queue), is sent the Expansion, and returns the Plan."""
+    n, t_multi, t_max = len(pose), search.t_multi, search.t_max
     max_depth = math.inf if search.horizon is None else search.horizon // t_multi
     root = _Node(pose, np.ones(n, dtype=bool), 0, None)
     stack = [root]
@@ -125,7 +163,7 @@ def solve(pose, target, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
             if node.depth >= max_depth:
                 stack.pop()
                 continue
-            _expand(node, target, cfg, search)
+            node.expansion = yield _request(node, target, cfg, search)
             nodes += 1
         positions = _next_child(node)
         if positions is None:
@@ -161,17 +199,17 @@ def solve(pose, target, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
     return Plan(False, np.zeros((0, n, 2)), lf_steps, nodes, deepest, trace)
 
 
-def _expand(node: _Node, target, cfg: SimConfig, search: SearchConfig) -> None:
+def _request(node: _Node, target, cfg: SimConfig, search: SearchConfig) -> tuple:
+    """The node's expansion request for `expand_many`; sets its child order and undo move."""
     vehicles = np.flatnonzero(node.active)
     queue = [preference_queue(node.pose[i], target[i], cfg, search.n_actions) for i in vehicles]
-    node.expansion = expand(node.pose, target, vehicles, queue, cfg, search.t_multi,
-                            search.margin)
     node.order = combined_order(len(vehicles), search.n_actions)
     node.undo = None
     if search.drop_undo and node.action is not None:
         undo = [INVERSE[node.action[i]] for i in vehicles]
         if all(u in q for u, q in zip(undo, queue)):
             node.undo = tuple(q.index(u) for u, q in zip(undo, queue))
+    return node.pose, target, vehicles, queue
 
 
 def _next_child(node: _Node) -> tuple[int, ...] | None:
