@@ -3,13 +3,15 @@
     python -m benchmarks.mfs_bench                     # E = 1 (the paper) and E = 1024
     python -m benchmarks.mfs_bench --envs 1 --cycles 10
     python -m benchmarks.mfs_bench --quick             # E = 1, 3 cycles
+    python -m benchmarks.mfs_bench --actor outputs/data_cost/sac/actor.msgpack
 
 The paper's settings: 6 vehicles, 128 rays, 10 sub-steps, cycles of 100 HF steps per
 environment, 20 SAC updates of batch 256 on the 128-128 MLP; the search with t_multi 2,
 t_max 100. A cycle is what `mfsjax.train.train` runs: the rollout (for mfs: chunks, searches,
 rewinds), storing the cycle's transitions, the updates. Both methods start from the same fresh
 actor (its own sampled actions, not the warm-up's uniform ones, so crashes are those of an
-untrained policy) and run their cycles alternately, so other load on the machine hurts both
+untrained policy: the most puzzles), or with --actor from a saved trained one (the crash rate
+of a run well into training), and run their cycles alternately, so other load on the machine hurts both
 alike. Reported: median and mean seconds per cycle, their ratio, and per
 mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps, chunks,
 and where its time went. Prints a table and writes JSON (default
@@ -39,9 +41,10 @@ TARGET_RATIO = 1.5
 DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
 
 
-def cycle_runners(num_envs: int, mfs_cfg: mfs.MFSConfig):
+def cycle_runners(num_envs: int, mfs_cfg: mfs.MFSConfig, actor: Path | None = None):
     """-> {method: (init, cycle, solver)} for sac and mfs at the paper's settings with E
-    environments; cycle(carry, c, timings) runs training cycle c and blocks."""
+    environments; cycle(carry, c, timings) runs training cycle c and blocks. actor: a saved
+actor (`mfsjax.train.train`'s actor.msgpack) both start from instead of a fresh one."""
     sim_cfg = SimConfig()
     sac_cfg = SACConfig(buffer_size=max(100_000, 100 * num_envs * sim_cfg.n_vehicles))
     runners = {}
@@ -64,14 +67,21 @@ def cycle_runners(num_envs: int, mfs_cfg: mfs.MFSConfig):
             jax.block_until_ready(carry)
             return carry, tally
 
-        init = lambda trainer=trainer: trainer.init(seed_keys(TrainConfig()))
+        def init(trainer=trainer):
+            carry = trainer.init(seed_keys(TrainConfig()))
+            if actor is None:
+                return carry
+            one = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
+            params = jax.tree.map(lambda x: x[None], mfs.load_expert(str(actor), one))
+            return carry.replace(agent=carry.agent.replace(actor_params=params))
+
         runners[method] = (init, cycle, solver)
     return runners
 
 
 def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
-            quiet: bool) -> dict:
-    runners = cycle_runners(num_envs, mfs_cfg)
+            quiet: bool, actor: Path | None = None) -> dict:
+    runners = cycle_runners(num_envs, mfs_cfg, actor)
     carries = {method: init() for method, (init, _, _) in runners.items()}
     seconds = {method: [] for method in runners}
     per_cycle, timings_all = [], Counter()
@@ -104,7 +114,8 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
                       "cycles_s": s} for method, s in seconds.items()}
     mean = lambda key: float(np.mean([row.get(key, 0.0) for row in per_cycle]))
     return {
-        "n_envs": num_envs, **{f"{m}_{k}": v for m, d in stats.items() for k, v in d.items()},
+        "n_envs": num_envs, "actor": str(actor) if actor else "fresh",
+        **{f"{m}_{k}": v for m, d in stats.items() for k, v in d.items()},
         "ratio_median": stats["mfs"]["median_s"] / stats["sac"]["median_s"],
         "ratio_mean": stats["mfs"]["mean_s"] / stats["sac"]["mean_s"],
         "per_cycle": per_cycle,
@@ -115,13 +126,14 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
 
 
 def table(rows: list[dict]) -> str:
-    head = (f"{'E':>5} {'sac s/cycle':>12} {'mfs s/cycle':>12} {'ratio':>6} {'hf/cycle':>9} "
-            f"{'found':>7} {'solved':>7} {'lf/cycle':>9} {'steps':>6} {'chunks':>6} "
+    head = (f"{'E':>5} {'actor':>7} {'sac s/cycle':>12} {'mfs s/cycle':>12} {'ratio':>6} "
+            f"{'hf/cycle':>9} {'found':>7} {'solved':>7} {'lf/cycle':>9} {'steps':>6} {'chunks':>6} "
             f"{'roll s':>7} {'search s':>8}")
     lines = [head]
     for r in rows:
         lines.append(
-            f"{r['n_envs']:>5} {r['sac_median_s']:>12.3f} {r['mfs_median_s']:>12.3f} "
+            f"{r['n_envs']:>5} {'fresh' if r['actor'] == 'fresh' else 'saved':>7} "
+            f"{r['sac_median_s']:>12.3f} {r['mfs_median_s']:>12.3f} "
             f"{r['ratio_median']:>6.2f} {r['mfs_hf_samples_per_cycle']:>9.0f} "
             f"{r['mfs_puzzles_found_per_cycle']:>7.1f} {r['mfs_puzzles_solved_per_cycle']:>7.1f} "
             f"{r['mfs_lf_samples_per_cycle']:>9.0f} {r['mfs_steps_per_cycle']:>6.0f} "
@@ -144,6 +156,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--run-ahead", type=int, default=mfs.MFSConfig.run_ahead)
     parser.add_argument("--overlap-search", action=argparse.BooleanOptionalAction,
                         default=mfs.MFSConfig.overlap_search)
+    parser.add_argument("--actor", type=Path, default=None,
+                        help="a saved actor.msgpack both methods start from (default: fresh)")
     parser.add_argument("--quick", action="store_true", help="E = 1, 3 cycles")
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -155,7 +169,7 @@ def main(argv=None) -> dict:
     rows = []
     for i, num_envs in enumerate(args.envs):
         cycles = args.cycles[min(i, len(args.cycles) - 1)]
-        rows.append(measure(num_envs, cycles, args.warmup, mfs_cfg, args.quiet))
+        rows.append(measure(num_envs, cycles, args.warmup, mfs_cfg, args.quiet, args.actor))
     print(table(rows))
     result = {"meta": {"jax": jax.__version__, "backend": jax.default_backend(),
                        "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),

@@ -17,7 +17,6 @@ same speed sign, as the authors' code searched.
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -37,10 +36,12 @@ def action_index(speed: int, steer: int) -> int:
 INVERSE = tuple(action_index(-int(s), int(p)) for s, p in ACTIONS)  # retraces the same arc
 
 
-def target_in_frame(pose, target) -> tuple[float, float]:
-    """The target's (x ahead, y left) in the frame of a vehicle at pose (x, y, theta)."""
-    dx, dy = float(target[0]) - float(pose[0]), float(target[1]) - float(pose[1])
-    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+def target_in_frame(pose, target):
+    """The target's (x ahead, y left) in the frame of a vehicle at pose (x, y, theta); pose
+    (..., 3) and target (..., 2) give arrays (...)."""
+    pose, target = np.asarray(pose, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    dx, dy = target[..., 0] - pose[..., 0], target[..., 1] - pose[..., 1]
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
     return dx * c + dy * s, dy * c - dx * s
 
 
@@ -53,17 +54,17 @@ def prior_action(pose, target, cfg: SimConfig) -> tuple[int, int]:
     left. Outside the circles this drives the arc towards the target; inside, the opposite
     manoeuvre makes room.
     """
-    return _prior(*target_in_frame(pose, target), cfg)
+    speed, steer = _prior(*target_in_frame(pose, target), cfg)
+    return int(speed), int(steer)
 
 
-def _prior(x: float, y: float, cfg: SimConfig) -> tuple[int, int]:
-    """prior_action of a target at (x ahead, y left) in the vehicle's frame."""
-    if abs(y) < cfg.reach_radius / 2:
-        return (1 if x >= 0 else -1), 0
+def _prior(x, y, cfg: SimConfig):
+    """prior_action of targets at (x ahead, y left) in the vehicles' frames: (speed, steer)."""
+    band = np.abs(y) < cfg.reach_radius / 2
     rho = cfg.turning_radius
-    inside = x * x + (abs(y) - rho) ** 2 < rho * rho
-    speed = -1 if inside != (x < 0) else 1
-    steer = -1 if inside != (y < 0) else 1
+    inside = x * x + (np.abs(y) - rho) ** 2 < rho * rho
+    speed = np.where(band, np.where(x >= 0, 1, -1), np.where(inside != (x < 0), -1, 1))
+    steer = np.where(band, 0, np.where(inside != (y < 0), -1, 1))
     return speed, steer
 
 
@@ -74,12 +75,30 @@ def _queue(speed: int, steer: int, side: int, n_actions: int) -> tuple[int, ...]
     return tuple(action_index(s, p) for s, p in ranked[:n_actions])
 
 
-def preference_queue(pose, target, cfg: SimConfig, n_actions: int = 6) -> tuple[int, ...]:
-    """One vehicle's actions (rows of ACTIONS) in order of preference, the prior first."""
+@functools.cache
+def _queue_table(n_actions: int) -> np.ndarray:
+    """(3, 3, 3, n_actions): _queue at [speed + 1, steer + 1, side + 1] (speed, side != 0)."""
+    table = np.zeros((3, 3, 3, n_actions), dtype=np.int64)
+    for speed in (-1, 1):
+        for steer in (-1, 0, 1):
+            for side in (-1, 1):
+                table[speed + 1, steer + 1, side + 1] = _queue(speed, steer, side, n_actions)
+    return table
+
+
+def preference_queues(pose, target, cfg: SimConfig, n_actions: int = 6) -> np.ndarray:
+    """The preference queues of vehicles at pose (..., 3) aiming at target (..., 2): their
+    actions (rows of ACTIONS) in order of preference, the prior first, (..., n_actions)."""
     if n_actions not in ACTION_SETS:
         raise ValueError(f"n_actions={n_actions!r} is invalid: allowed one of {ACTION_SETS}")
     x, y = target_in_frame(pose, target)
-    return _queue(*_prior(x, y, cfg), 1 if y >= 0 else -1, n_actions)
+    speed, steer = _prior(x, y, cfg)
+    return _queue_table(n_actions)[speed + 1, steer + 1, np.where(y >= 0, 2, 0)]
+
+
+def preference_queue(pose, target, cfg: SimConfig, n_actions: int = 6) -> tuple[int, ...]:
+    """One vehicle's actions (rows of ACTIONS) in order of preference, the prior first."""
+    return tuple(preference_queues(pose, target, cfg, n_actions).tolist())
 
 
 def combined_actions(n: int, size: int) -> Iterator[tuple[int, ...]]:

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mfsjax.puzzle.actions import ACTIONS
+from mfsjax.puzzle.actions import ACTIONS, preference_queues
 from mfsjax.sim import dynamics
 from mfsjax.sim.config import SimConfig
 
@@ -61,21 +61,26 @@ def expand(pose, target, vehicles, queue, cfg: SimConfig, t_multi: int,
     return expand_many([(pose, target, vehicles, queue)], cfg, t_multi, margin)[0]
 
 
-def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0) -> list:
+def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0,
+                n_actions: int = 6) -> list:
     """`expand` of many nodes, (pose, target, vehicles, queue) each, possibly of different
-    puzzles: the nodes with the same number of vehicles k are evaluated as one batch, element
-    by element the same arithmetic as one node alone."""
+    puzzles; a queue None stands for the vehicles' preference queues of n_actions actions.
+    The nodes with the same number of vehicles are evaluated as one batch, element by element
+    the same arithmetic as one node alone."""
     expansions = [None] * len(requests)
-    groups: dict[tuple, list[int]] = {}
-    for index, (_, _, vehicles, queue) in enumerate(requests):
-        groups.setdefault(np.shape(queue), []).append(index)
+    groups: dict[int, list[int]] = {}
+    for index, (_, _, vehicles, _) in enumerate(requests):
+        groups.setdefault(len(vehicles), []).append(index)
     for indices in groups.values():
         vehicles = [np.asarray(requests[i][2]) for i in indices]
-        queue = np.stack([np.asarray(requests[i][3]) for i in indices])  # (B, k, A)
         start = np.stack([np.asarray(requests[i][0], dtype=np.float64)[v]
                           for i, v in zip(indices, vehicles)])  # (B, k, 3)
         aim = np.stack([np.asarray(requests[i][1], dtype=np.float64)[v]
                         for i, v in zip(indices, vehicles)])  # (B, k, 2)
+        queue = preference_queues(start, aim, cfg, n_actions)  # (B, k, A)
+        for b, i in enumerate(indices):
+            if requests[i][3] is not None:
+                queue[b] = requests[i][3]
         pose, arrived, wall, pair_crash = _expand_batch(start, aim, queue, cfg, t_multi, margin)
         for b, i in enumerate(indices):
             expansions[i] = Expansion(vehicles=vehicles[b], queue=queue[b], pose=pose[b],
@@ -138,9 +143,9 @@ def crashes(expansion: Expansion, positions: tuple[int, ...]) -> bool:
 
 def child_state(expansion: Expansion, positions: tuple[int, ...], pose, active):
     """(pose (n, 3), active (n,)) after a crash-free combined action; parked vehicles stay."""
-    rows = np.arange(len(positions))
     pose = np.array(pose, dtype=np.float64)
     active = np.array(active, dtype=bool)
-    pose[expansion.vehicles] = expansion.pose[rows, positions]
-    active[expansion.vehicles] = ~expansion.arrived[rows, positions]
+    for row, (vehicle, position) in enumerate(zip(expansion.vehicles.tolist(), positions)):
+        pose[vehicle] = expansion.pose[row, position]
+        active[vehicle] = not expansion.arrived[row, position]
     return pose, active

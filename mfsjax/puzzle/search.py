@@ -17,8 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mfsjax.puzzle.actions import (ACTION_SETS, ACTIONS, INVERSE, combined_order,
-                                   preference_queue)
+from mfsjax.puzzle.actions import ACTION_SETS, ACTIONS, INVERSE, combined_order
 from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand_many
 from mfsjax.sim.config import SimConfig
 
@@ -136,18 +135,18 @@ def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
         if pose.ndim != 2 or pose.shape[1] != 3 or target.shape != (len(pose), 2):
             raise ValueError(f"puzzle {index}: pose {pose.shape} and target {target.shape}: "
                              f"allowed (n, 3) and (n, 2)")
-        searches[index] = _search(pose, target, cfg, search)
+        searches[index] = _search(pose, target, search)
         advance(index, None)
     while pending:
         requests = list(pending.items())
         expansions = expand_many([request for _, request in requests], cfg, t_multi,
-                                 search.margin)
+                                 search.margin, search.n_actions)
         for (index, _), expansion in zip(requests, expansions):
             advance(index, expansion)
     return plans
 
 
-def _search(pose, target, cfg: SimConfig, search: SearchConfig):
+def _search(pose, target, search: SearchConfig):
     """The search of one puzzle as a generator: it yields each node's expansion request
     (pose, target, vehicles, queue), is sent the Expansion, and returns the Plan."""
     n, t_multi, t_max = len(pose), search.t_multi, search.t_max
@@ -163,7 +162,8 @@ def _search(pose, target, cfg: SimConfig, search: SearchConfig):
             if node.depth >= max_depth:
                 stack.pop()
                 continue
-            node.expansion = yield _request(node, target, cfg, search)
+            node.expansion = yield _request(node, target)
+            _set_order(node, search)
             nodes += 1
         positions = _next_child(node)
         if positions is None:
@@ -199,17 +199,21 @@ def _search(pose, target, cfg: SimConfig, search: SearchConfig):
     return Plan(False, np.zeros((0, n, 2)), lf_steps, nodes, deepest, trace)
 
 
-def _request(node: _Node, target, cfg: SimConfig, search: SearchConfig) -> tuple:
-    """The node's expansion request for `expand_many`; sets its child order and undo move."""
-    vehicles = np.flatnonzero(node.active)
-    queue = [preference_queue(node.pose[i], target[i], cfg, search.n_actions) for i in vehicles]
+def _request(node: _Node, target) -> tuple:
+    """The node's expansion request for `expand_many`: its active vehicles, their preference
+    queues."""
+    return node.pose, target, np.flatnonzero(node.active), None
+
+
+def _set_order(node: _Node, search: SearchConfig) -> None:
+    """The expanded node's child order, and the child that undoes its move (drop_undo)."""
+    vehicles, queue = node.expansion.vehicles, node.expansion.queue.tolist()
     node.order = combined_order(len(vehicles), search.n_actions)
     node.undo = None
     if search.drop_undo and node.action is not None:
         undo = [INVERSE[node.action[i]] for i in vehicles]
         if all(u in q for u, q in zip(undo, queue)):
             node.undo = tuple(q.index(u) for u, q in zip(undo, queue))
-    return node.pose, target, vehicles, queue
 
 
 def _next_child(node: _Node) -> tuple[int, ...] | None:
