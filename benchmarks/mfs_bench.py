@@ -12,10 +12,11 @@ rewinds), storing the cycle's transitions, the updates. Both methods start from 
 actor (its own sampled actions, not the warm-up's uniform ones, so crashes are those of an
 untrained policy: the most puzzles), or with --actor from a saved trained one (the crash rate
 of a run well into training), and run their cycles alternately, so other load on the machine hurts both
-alike. Reported: median and mean seconds per cycle, their ratio, and per
+alike. Reported: mean (the table's ratio) and median seconds per cycle, and per
 mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps, chunks,
 and where its time went. Prints a table and writes JSON (default
-benchmarks/results/mfs_bench.json).
+benchmarks/results/mfs_bench.json). The mean is the measure at E > 1: an environment that
+runs ahead does part of the next cycle's work, so single cycles take 1 or 2 episodes' steps.
 """
 
 from __future__ import annotations
@@ -133,13 +134,13 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"{r['n_envs']:>5} {'fresh' if r['actor'] == 'fresh' else 'saved':>7} "
-            f"{r['sac_median_s']:>12.3f} {r['mfs_median_s']:>12.3f} "
-            f"{r['ratio_median']:>6.2f} {r['mfs_hf_samples_per_cycle']:>9.0f} "
+            f"{r['sac_mean_s']:>12.3f} {r['mfs_mean_s']:>12.3f} "
+            f"{r['ratio_mean']:>6.2f} {r['mfs_hf_samples_per_cycle']:>9.0f} "
             f"{r['mfs_puzzles_found_per_cycle']:>7.1f} {r['mfs_puzzles_solved_per_cycle']:>7.1f} "
             f"{r['mfs_lf_samples_per_cycle']:>9.0f} {r['mfs_steps_per_cycle']:>6.0f} "
             f"{r['mfs_chunks_per_cycle']:>6.1f} {r['mfs_rollout_per_cycle']:>7.3f} "
             f"{r['mfs_search_per_cycle']:>8.3f}")
-    lines.append(f"(medians over the measured cycles; ratio = mfs / sac, target <= "
+    lines.append(f"(means over the measured cycles; ratio = mfs / sac, target <= "
                  f"{TARGET_RATIO}; hf, found, solved, lf, steps, chunks, roll and search are "
                  f"means per mfs cycle)")
     return "\n".join(lines)
