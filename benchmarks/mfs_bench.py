@@ -22,7 +22,6 @@ runs ahead does part of the next cycle's work, so single cycles take 1 or 2 epis
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -33,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.sim_bench import write_report
 from mfsjax import mfs
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
@@ -178,9 +178,7 @@ def main(argv=None) -> dict:
                        "mfs_config": mfs_cfg.__dict__, "args": {k: str(v) for k, v in
                                                                vars(args).items()}},
               "target_ratio": TARGET_RATIO, "rows": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out}")
+    write_report(args.out, result)
     return result
 
 

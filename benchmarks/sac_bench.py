@@ -18,7 +18,6 @@ Prints tables and writes JSON (default benchmarks/results/sac_bench.json).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -28,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.sim_bench import write_report
 from mfsjax.sac import SACConfig, Transition, buffer_add, buffer_init, make_sac
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig, make_trainer, seed_keys
@@ -184,9 +184,7 @@ def main(argv=None) -> dict:
     for row in cycles:
         print(f"{row['num_envs']:>5} {row['cycles_per_s']:>9.2f} "
               f"{row['hf_transitions_per_s']:>11.0f} {row['seconds_per_1000_cycles']:>16.0f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
-    print(f"\nwrote {args.out}")
+    write_report(args.out, report)
     return report
 
 

@@ -278,6 +278,13 @@ def fmt(value, spec: str = ".3g") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def write_report(path: Path, report: dict) -> None:
+    """A benchmark's JSON report at path (its folder made), and a line saying where."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1, default=str))
+    print(f"\nwrote {path}")
+
+
 def markdown_table(header: list[str], lines: list[list[str]]) -> str:
     widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(header)]
     row = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths)) + " |"
@@ -452,9 +459,7 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     results = run(args)
     print(report(results))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1, default=str))
-    print(f"\nwrote {args.out}")
+    write_report(args.out, results)
     return results
 
 
