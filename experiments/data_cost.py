@@ -180,25 +180,41 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
             "epochs": result["epochs"], "scores": result["scores"],
             "scores_unshaped": result["scores_unshaped"], "hf_samples_by_epoch": hf.tolist()}
     per_epoch = base.eval_every * base.steps_per_cycle * base.num_envs
-    stored = lambda run: np.outer(run["epochs"], np.ones(len(run["seeds"]))) * per_epoch
-    savings = {}
-    if "sac" in runs:
-        counted = {m: {**run, "stored_by_seed": stored(run)} for m, run in runs.items()}
-        sac = counted["sac"]
-        for method in (m for m in runs if m != "sac"):
-            run = counted[method]
-            savings[method] = {
-                kind: [bootstrap_saving(sac[key], sac[hf], run[key], run[hf], f, exp.resamples,
-                                        exp.confidence) for f in exp.fractions]
-                for kind, (key, hf) in SAVING_KINDS.items()}
     first = next(iter(runs.values()))
-    return {"methods": methods, "savings": savings, "naive": first["naive"],
+    return {"methods": methods,
+            "savings": savings(runs, per_epoch, exp.fractions, exp.resamples, exp.confidence),
+            "naive": first["naive"],
             "protocol": {"seeds": base.seeds, "cycles": base.cycles,
                          "steps_per_cycle": base.steps_per_cycle,
                          "updates_per_cycle": base.updates_per_cycle,
                          "eval_every": base.eval_every, "num_envs": base.num_envs,
                          "n_vehicles": sim_cfg.n_vehicles, "n_laser": sim_cfg.n_laser},
             "paper": {**PAPER, "saving": {str(k): v for k, v in PAPER["saving"].items()}}}
+
+
+def savings(runs: dict, per_epoch: int, fractions, resamples: int, confidence: float) -> dict:
+    """method -> kind -> [bootstrap_saving vs sac at each fraction] for every method but sac
+    (empty without sac). runs: method -> scores, scores_unshaped, hf_samples_by_seed and
+    epochs, per epoch (and seed); per_epoch: HF samples stored per epoch."""
+    if "sac" not in runs:
+        return {}
+    stored = lambda run: np.outer(run["epochs"], np.ones(np.shape(run["scores"])[1])) * per_epoch
+    counted = {m: {**run, "stored_by_seed": stored(run)} for m, run in runs.items()}
+    sac = counted["sac"]
+    return {method: {kind: [bootstrap_saving(sac[key], sac[hf], run[key], run[hf], f, resamples,
+                                             confidence) for f in fractions]
+                     for kind, (key, hf) in SAVING_KINDS.items()}
+            for method, run in counted.items() if method != "sac"}
+
+
+def resummarise(results: dict, fractions, resamples: int = 10_000,
+                confidence: float = 0.95) -> dict:
+    """A data_cost results.json with its savings recomputed at other fractions (no training)."""
+    p = results["protocol"]
+    runs = {m: {**r, "hf_samples_by_seed": r["hf_samples_by_epoch"]}
+            for m, r in results["methods"].items()}
+    per_epoch = p["eval_every"] * p["steps_per_cycle"] * p["num_envs"]
+    return {**results, "savings": savings(runs, per_epoch, fractions, resamples, confidence)}
 
 
 def _final(value):
@@ -268,3 +284,23 @@ def plot(results: dict, runs: dict, run_dir: Path) -> list[str]:
     ax.legend()
     fig.savefig(run_dir / "data_cost_hf.png", dpi=120)
     return [str(run_dir / "data_cost.png"), str(run_dir / "data_cost_hf.png")]
+
+
+def main(argv=None) -> None:
+    """python -m experiments.data_cost RESULTS.json --fractions 0.5 0.75: the savings of a
+    finished run at other fractions of SAC's final score, printed."""
+    import argparse
+    parser = argparse.ArgumentParser(description=main.__doc__.split(":")[0])
+    parser.add_argument("results", type=Path, help="a data_cost run's results.json")
+    parser.add_argument("--fractions", type=float, nargs="+", required=True)
+    parser.add_argument("--resamples", type=int, default=Config.resamples)
+    args = parser.parse_args(argv)
+    bad = [f for f in args.fractions if not 0 < f <= 1]
+    if bad:
+        parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
+    print(tables(resummarise(json.loads(args.results.read_text()), args.fractions,
+                             args.resamples)))
+
+
+if __name__ == "__main__":
+    main()

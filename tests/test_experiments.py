@@ -97,6 +97,21 @@ def test_data_cost_small_run(runs):
     assert "saving [95% CI]" in printed
 
 
+def test_data_cost_resummarised_from_its_results_json(runs, capsys):
+    """Savings recomputed from results.json alone: the run's own at its fractions, new rows
+    at others (the command line prints them)."""
+    results, run_dir, _ = runs["data_cost"]
+    saved = json.loads((run_dir / "results.json").read_text())
+    again = data_cost.resummarise(saved, [1.0, 0.9], resamples=50)
+    assert again["savings"] == results["savings"]
+    data_cost.main([str(run_dir / "results.json"), "--fractions", "0.5", "--resamples", "50"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if " 50% " in line]
+    assert len(rows) == 6  # mfs and expert x 3 kinds at the one fraction asked for
+    with pytest.raises(SystemExit):
+        data_cost.main([str(run_dir / "results.json"), "--fractions", "1.5"])
+    assert "--fractions [1.5] is invalid: allowed numbers in (0, 1]" in capsys.readouterr().err
+
+
 def compose_run(experiment, overrides):
     register()
     with initialize(version_base=None, config_path=None):
