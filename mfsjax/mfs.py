@@ -76,8 +76,12 @@ class MFSConfig:
     Figure 5's six actions; n_actions=3 and drop_undo=True are the authors' code).
     search_once_per_window: after a rewind for a crash at episode step t, crashes at steps
     <= t of that episode start no search (as the authors' code). workers: processes solving
-    the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU but
-    one, which the device rollout keeps busy; 0 or 1: in this process). expert_path: an actor saved by a previous run (its run
+    the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU, but
+    one fewer with overlap_search, whose rollout keeps a CPU busy; 0 or 1: in this process).
+    overlap_search: let the next chunk run while the host searches; it pays where the rollout
+    runs on an accelerator, but on a CPU-only machine the search takes the cores the rollout
+    needs (benchmarks/mfs_bench.py at E = 1024 on 2 cores, in this process: 1.83x sac per
+    cycle with it, 1.60x without; 1.46x without and 2 workers), so it is off by default. expert_path: an actor saved by a previous run (its run
     directory's actor.msgpack), required by method=expert; its dep vehicles then follow the
     expert's mean action for expert_horizon steps after the rewind, or until they arrive or
     crash (100: the longest plan a DFS with the default t_max can return).
@@ -95,7 +99,7 @@ class MFSConfig:
     drop_undo: bool = SearchConfig.drop_undo
     prune_visited: bool = SearchConfig.prune_visited
     margin: float = SearchConfig.margin
-    overlap_search: bool = True  # decide a chunk's puzzles while the next chunk runs
+    overlap_search: bool = False  # decide a chunk's puzzles while the next chunk runs
     workers: int = -1
     parallel_min: int = 16
     expert_path: str = ""
@@ -438,7 +442,8 @@ class Solver:
     def __init__(self, sim_cfg: sim.SimConfig, mfs_cfg: MFSConfig):
         self.lf = sim_cfg.lf()
         self.search = mfs_cfg.search()
-        self.workers = (os.cpu_count() or 1) - 1 if mfs_cfg.workers < 0 else mfs_cfg.workers
+        spare = (os.cpu_count() or 1) - mfs_cfg.overlap_search  # the overlapped rollout keeps one
+        self.workers = spare if mfs_cfg.workers < 0 else mfs_cfg.workers
         self.parallel_min = mfs_cfg.parallel_min
         self._pool = None
 

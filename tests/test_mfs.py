@@ -25,7 +25,7 @@ SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
 SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
 TRAIN = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
                     updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
-MFS_CFG = MFSConfig()
+MFS_CFG = MFSConfig(overlap_search=True)  # the planted test covers the default, no overlap
 
 # the planted puzzle: two vehicles whose straight paths cross the origin at the same time
 T_PLANT = 40
