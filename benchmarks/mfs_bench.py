@@ -3,7 +3,7 @@
     python -m benchmarks.mfs_bench                     # E = 1 (the paper) and E = 1024
     python -m benchmarks.mfs_bench --envs 1 --cycles 10
     python -m benchmarks.mfs_bench --quick             # E = 1, 3 cycles
-    python -m benchmarks.mfs_bench --actor outputs/data_cost/sac/actor.msgpack
+    python -m benchmarks.mfs_bench --actor <data_cost run>/sac/actor.msgpack
 
 The paper's settings: 6 vehicles, 128 rays, 10 sub-steps, cycles of 100 HF steps per
 environment, 20 SAC updates of batch 256 on the 128-128 MLP; the search with t_multi 2,
