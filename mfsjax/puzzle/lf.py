@@ -77,10 +77,11 @@ def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0,
                           for i, v in zip(indices, vehicles)])  # (B, k, 3)
         aim = np.stack([np.asarray(requests[i][1], dtype=np.float64)[v]
                         for i, v in zip(indices, vehicles)])  # (B, k, 2)
-        queue = preference_queues(start, aim, cfg, n_actions)  # (B, k, A)
-        for b, i in enumerate(indices):
-            if requests[i][3] is not None:
-                queue[b] = requests[i][3]
+        given = [requests[i][3] for i in indices]
+        preferred = (preference_queues(start, aim, cfg, n_actions)
+                     if any(q is None for q in given) else None)
+        queue = np.stack([preferred[b] if q is None else np.asarray(q)
+                          for b, q in enumerate(given)])  # (B, k, A)
         pose, arrived, wall, pair_crash = _expand_batch(start, aim, queue, cfg, t_multi, margin)
         for b, i in enumerate(indices):
             expansions[i] = Expansion(vehicles=vehicles[b], queue=queue[b], pose=pose[b],
