@@ -22,6 +22,7 @@ score without the shaping term, and for the score with stored instead of simulat
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import time
@@ -289,7 +290,6 @@ def plot(results: dict, runs: dict, run_dir: Path) -> list[str]:
 def main(argv=None) -> None:
     """python -m experiments.data_cost RESULTS.json --fractions 0.5 0.75: the savings of a
     finished run at other fractions of SAC's final score, printed."""
-    import argparse
     parser = argparse.ArgumentParser(description=main.__doc__.split(":")[0])
     parser.add_argument("results", type=Path, help="a data_cost run's results.json")
     parser.add_argument("--fractions", type=float, nargs="+", required=True)

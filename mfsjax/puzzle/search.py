@@ -148,7 +148,8 @@ def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
 
 def _search(pose, target, search: SearchConfig):
     """The search of one puzzle as a generator: it yields each node's expansion request
-    (pose, target, vehicles, queue), is sent the Expansion, and returns the Plan."""
+    (pose, target, vehicles, None for the preference queues), is sent the Expansion, and
+    returns the Plan."""
     n, t_multi, t_max = len(pose), search.t_multi, search.t_max
     max_depth = math.inf if search.horizon is None else search.horizon // t_multi
     root = _Node(pose, np.ones(n, dtype=bool), 0, None)
@@ -207,10 +208,11 @@ def _request(node: _Node, target) -> tuple:
 
 def _set_order(node: _Node, search: SearchConfig) -> None:
     """The expanded node's child order, and the child that undoes its move (drop_undo)."""
-    vehicles, queue = node.expansion.vehicles, node.expansion.queue.tolist()
+    vehicles = node.expansion.vehicles
     node.order = combined_order(len(vehicles), search.n_actions)
     node.undo = None
     if search.drop_undo and node.action is not None:
+        queue = node.expansion.queue.tolist()
         undo = [INVERSE[node.action[i]] for i in vehicles]
         if all(u in q for u, q in zip(undo, queue)):
             node.undo = tuple(q.index(u) for u, q in zip(undo, queue))
