@@ -6,9 +6,14 @@ adding its name to EXPERIMENTS.
 
 Top-level fields shared by the training experiments: `method`, `seed` (the first seed),
 `seeds` (how many are trained together in one process), `resume`, the `train` node (the
-protocol: cycles, num_envs, eval_every, checkpoint_every, ...) and the `mfs` node (the
-settings of methods mfs and expert, `mfsjax.mfs.MFSConfig`: chunk_steps, t_h, t_multi, t_max,
-keep_crash_transitions, expert_path, ...). `-m` sweeps run in parallel
+protocol: cycles, num_envs, eval_every, checkpoint_every, ...) and the `mfs` group (the
+settings of methods mfs and expert, `mfsjax.mfs.MFSConfig`), whose presets are `mfs=paper`
+(Algorithm 1 as the paper states it: every crash searched, a failed search's crash stands,
+the search sees the dep vehicles only, six actions) and `mfs=authors` (what the authors' code
+does beyond it: the fading search gate, windows from the last search's start, a failed
+search retried one step back, the other vehicles frozen in the search, plans run open loop,
+three actions and drop_undo); fields override either (`mfs=authors mfs.search_decay=0`).
+`-m` sweeps run in parallel
 processes through the joblib launcher (`hydra/launcher=basic` runs them one after another).
 """
 
@@ -28,6 +33,13 @@ from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig
 
 EXPERIMENTS = ("demo", "train", "dfs_table", "fidelity_cost", "data_cost", "compare")
+MFS_PRESETS = {
+    "paper": {"search_decay": 0.0},
+    "authors": {"search_decay": 11.513, "search_window": "start", "failed_search": "retry",
+                "lf_neighbours": "frozen", "open_loop_plans": True, "n_actions": 3,
+                "drop_undo": True},
+}
+DEFAULT_MFS = "authors"  # the preset that saves more HF samples at SAC's final score
 TOP_LEVEL_TRAIN_FIELDS = ("method", "seed", "seeds")  # TrainConfig fields set at the top level
 
 
@@ -50,7 +62,8 @@ MFSNode = _mutable(MFSConfig)
 @dataclass
 class RunConfig:
     defaults: list[Any] = field(default_factory=lambda: [
-        "_self_", {"sim": "paper"}, {"agent": "sac"}, {"experiment": "compare"},
+        "_self_", {"sim": "paper"}, {"agent": "sac"}, {"mfs": DEFAULT_MFS},
+        {"experiment": "compare"},
         {"override hydra/launcher": "joblib"}])
     sim: Any = MISSING
     agent: Any = MISSING
@@ -60,7 +73,7 @@ class RunConfig:
     method: str = "sac"
     resume: bool = False
     train: Any = field(default_factory=TrainNode)
-    mfs: Any = field(default_factory=MFSNode)
+    mfs: Any = MISSING
 
 
 def register() -> ConfigStore:
@@ -69,6 +82,8 @@ def register() -> ConfigStore:
     cs.store(group="sim", name="paper", node=_mutable(SimConfig))
     cs.store(group="sim", name="small", node=_mutable(SimConfig)(n_vehicles=2, n_laser=8))
     cs.store(group="agent", name="sac", node=_mutable(SACConfig))
+    for name, fields in MFS_PRESETS.items():
+        cs.store(group="mfs", name=name, node=MFSNode(**fields))
     for name in EXPERIMENTS:
         module = importlib.import_module(f"experiments.{name}")
         cs.store(group="experiment", name=name, node=module.Config)

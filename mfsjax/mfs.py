@@ -61,6 +61,9 @@ SIM_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "si
 SEARCH_FIELDS = {"t_multi": "t_multi", "t_max": "t_max", "n_actions": "n_actions",
                  "search_horizon": "horizon", "drop_undo": "drop_undo",
                  "prune_visited": "prune_visited", "margin": "margin"}  # ours -> SearchConfig
+SEARCH_WINDOWS = ("crash", "start")
+FAILED_SEARCH = ("stand", "retry")
+LF_NEIGHBOURS = ("absent", "frozen")
 
 
 def _require(ok: bool, field: str, value, allowed: str) -> None:
@@ -78,6 +81,17 @@ class MFSConfig:
     <= t of that episode start no search (as the authors' code). workers: processes solving
     the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU, but
     one fewer with overlap_search, whose rollout keeps a CPU busy; 0 or 1: in this process).
+    search_decay: the search gate of the authors' code; a crash the window allows starts a
+    search with probability exp(-search_decay * cycle / cycles), else it stands as an
+    ordinary crash (0: every crash is searched). search_window: which crashes a window
+    covers: "crash", those up to the rewound crash's step; "start", those at steps t with
+    t - t_h - 1 <= the last search's t_start (-1 at an episode's start), as the authors'
+    code. failed_search: "stand", the crash of a failed search stands; "retry", it is dropped,
+    every vehicle goes back one step and draws a fresh action, and the crashed vehicles are
+    marked: the next crash of a marked vehicle stands. lf_neighbours: "absent", the search
+    sees the dep vehicles only; "frozen", the other vehicles too, fixed at their t_start
+    positions. open_loop_plans: a dep vehicle follows its plan for the plan's whole length
+    (the authors' code) instead of handing back to the policy when it arrives or crashes.
     overlap_search: let the next chunk run while the host searches; it pays where the rollout
     runs on an accelerator, but on a CPU-only machine the search takes the cores the rollout
     needs (benchmarks/mfs_bench.py at E = 1024 on 2 cores, in this process: 1.83x sac per
@@ -92,6 +106,11 @@ class MFSConfig:
     keep_crash_transitions: bool = False  # store the transitions a rewind drops
     search_once_per_window: bool = True
     run_ahead: int = 1  # episodes an environment may work ahead of the cycle's (0: it waits)
+    search_decay: float = 11.513  # p = 0.1 at 20% of training, 1e-5 at the end
+    search_window: str = "crash"
+    failed_search: str = "stand"
+    lf_neighbours: str = "absent"
+    open_loop_plans: bool = False
     t_multi: int = SearchConfig.t_multi
     t_max: int = SearchConfig.t_max
     n_actions: int = SearchConfig.n_actions
@@ -111,7 +130,15 @@ class MFSConfig:
                           ("parallel_min", 1), ("expert_horizon", 1)):
             value = getattr(self, name)
             _require(is_int(value) and value >= low, name, value, f"an int >= {low}")
-        for name in ("keep_crash_transitions", "search_once_per_window", "overlap_search"):
+        for name, allowed in (("search_window", SEARCH_WINDOWS),
+                              ("failed_search", FAILED_SEARCH), ("lf_neighbours", LF_NEIGHBOURS)):
+            value = getattr(self, name)
+            _require(value in allowed, name, value, f"one of {allowed}")
+        _require(isinstance(self.search_decay, (int, float)) and not isinstance(
+            self.search_decay, bool) and 0 <= self.search_decay < math.inf, "search_decay",
+            self.search_decay, "a finite number >= 0")
+        for name in ("keep_crash_transitions", "search_once_per_window", "overlap_search",
+                     "open_loop_plans"):
             _require(isinstance(getattr(self, name), bool), name, getattr(self, name),
                      "True or False")
         _require(isinstance(self.expert_path, str), "expert_path", self.expert_path,
@@ -192,9 +219,12 @@ class MFSState:
     episode: Array  # (E,) int32 episodes finished since the run began: the one it works on
     floor: Array  # (E,) int32 the last rewind's t_start: earlier history slots are stale
     window_end: Array  # (E,) int32 crashes at steps <= this start no search (-1: none)
+    marked: Array  # (E, n) bool: a failed search's vehicles, whose next crash stands (retry)
     paused: Array  # (E,) bool waiting for the host on a puzzle
     puzzle: PuzzleFlags  # (E, ...) the crash each paused environment waits on
+    plans_before: tuple  # ((E, n) step, (E, n) active) of the plans before the paused step
     hf_steps: Array  # () int32 HF steps simulated since the last finish, rewound ones included
+    gated_out: Array  # () int32 crash components the gate let stand since the last finish
     finite: Array  # () bool every action so far was finite
 
 
@@ -219,16 +249,32 @@ def _pick(mask, new, old):
         lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
+def search_probability(search_decay: float, cycle, cycles: int):
+    """The search gate's probability at a training cycle: exp(-search_decay * cycle / cycles)."""
+    return jnp.exp(-search_decay * jnp.asarray(cycle, jnp.float32) / cycles)
+
+
+def search_gate(key, cycle, cycles: int, search_decay: float, num_envs: int):
+    """(E,) bool: which environments may start a search this step (a uniform draw each)."""
+    draw = jax.random.uniform(key, (num_envs,))
+    return draw < search_probability(search_decay, cycle, cycles)
+
+
 def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
-                 expert_act: Callable | None = None, traces: Counter | None = None):
+                 expert_act: Callable | None = None, traces: Counter | None = None,
+                 cycles: int = 1):
     """The per-seed device functions of the MFS rollout, a SeedRollout.
 
     policy(params, obs, env_state, key) -> action is the trained policy's exploration;
     expert_act(expert_params, obs) -> action makes this the expert method (None: plans from
     the search). traces counts how often each function is traced (a recompile guard).
+    cycles: the run's training cycles, which the search gate fades over.
     """
     cfg, T, E = env.cfg, env.cfg.max_steps, num_envs
     n, K = cfg.n_vehicles, mfs_cfg.run_ahead + 1
+    window_by_start = mfs_cfg.search_once_per_window and mfs_cfg.search_window == "start"
+    window_open = mfs_cfg.t_h if window_by_start else -1  # window_end at an episode's start
+    retry = mfs_cfg.failed_search == "retry"
     chunk_steps = mfs_cfg.chunk_length(E, T)
     horizon = mfs_cfg.plan_horizon(T)  # the expert leaves the actions unused
     traces = Counter() if traces is None else traces
@@ -246,6 +292,7 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
             arrived=zeros(T, E, n, dtype=bool), from_plan=zeros(T, E, n, dtype=bool),
             sim=jax.tree.map(lambda x: jnp.zeros((K, T) + x.shape, x.dtype), env_state.sim))
         none = jnp.full((E,), -1, jnp.int32)
+        no_plan_step = jnp.zeros((E, n), jnp.int32), jnp.zeros((E, n), bool)
         puzzle = PuzzleFlags(found=jnp.zeros(E, bool), component=jnp.full((E, n), -1, jnp.int32),
                              t_start=none, t=none, pose=jnp.zeros((E, n, 3)),
                              target=jnp.zeros((E, n, 2)))
@@ -253,8 +300,10 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
             episodes=episodes, history=init_history(env_state.sim, mfs_cfg.t_h),
             plans=init_plans(n, horizon, (E,)),
             episode=jnp.where(env_state.t >= T, -1, 0).astype(jnp.int32),
-            floor=jnp.zeros(E, jnp.int32), window_end=none, paused=jnp.zeros(E, bool),
-            puzzle=puzzle, hf_steps=jnp.int32(0), finite=jnp.bool_(True))
+            floor=jnp.zeros(E, jnp.int32), window_end=jnp.full((E,), window_open, jnp.int32),
+            marked=jnp.zeros((E, n), bool), paused=jnp.zeros(E, bool), puzzle=puzzle,
+            plans_before=no_plan_step, hf_steps=jnp.int32(0), gated_out=jnp.int32(0),
+            finite=jnp.bool_(True))
         return state
 
     def mix(plans: PlanBuffer, policy_action, obs, expert_params):
@@ -294,7 +343,8 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
             reset_obs, mode="drop"))
         plans = state.plans.replace(active=state.plans.active & ~may_start[:, None])
         floor = jnp.where(may_start, 0, state.floor)
-        window_end = jnp.where(may_start, -1, state.window_end)
+        window_end = jnp.where(may_start, window_open, state.window_end)
+        marked = state.marked & ~may_start[:, None]
 
         running = ~state.paused & (env_state.t < T) & (episode <= limit) & proceed
         t = env_state.t
@@ -304,7 +354,18 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         next_obs, next_state, reward, _, _, info = jax.vmap(env.step)(
             jax.random.split(k_step, E), env_state, action)
         flags = detect(history, info["crashed"], info["pose"], cfg, floor)
-        search = running & flags.found & (t > window_end)
+        crashed = info["crashed"] & running[:, None]
+        candidate = flags.found & (t > window_end) & ~jnp.any(crashed & marked, axis=-1)
+        candidate = candidate & running
+        search = candidate
+        if mfs_cfg.search_decay > 0:
+            search = candidate & search_gate(jax.random.fold_in(k_step, 1), cycle, cycles,
+                                             mfs_cfg.search_decay, E)
+        components = jnp.sum(flags.component == jnp.arange(n), axis=-1, dtype=jnp.int32)
+        if window_by_start:
+            window_end = jnp.where(search, flags.t_start + mfs_cfg.t_h + 1, window_end)
+        handback = (jnp.zeros_like(info["arrived"]),) if mfs_cfg.open_loop_plans else (
+            info["arrived"], info["crashed"])
 
         slot = jnp.where(running, t, T)  # T and T + 1 are out of range: dropped
         put = lambda buffer, value: buffer.at[row, slot, envs].set(value, mode="drop")
@@ -317,9 +378,13 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
             sim=jax.tree.map(put, ep.sim, env_state.sim))
         state = state.replace(
             episodes=ep, history=history, episode=episode, floor=floor, window_end=window_end,
-            plans=_pick(running, advance(plans, info["arrived"], info["crashed"]), plans),
+            marked=marked & ~crashed,
+            plans=_pick(running, advance(plans, *handback), plans),
             paused=state.paused | search, puzzle=_pick(search, flags, state.puzzle),
+            plans_before=_pick(search, (plans.step, plans.active), state.plans_before),
             hf_steps=state.hf_steps + jnp.sum(running, dtype=jnp.int32),
+            gated_out=state.gated_out + jnp.sum(
+                jnp.where(candidate & ~search, components, 0), dtype=jnp.int32),
             finite=state.finite & jnp.all(jnp.isfinite(action) | ~running[:, None, None]))
         return (count + proceed, _pick(running, next_state, env_state),
                 _pick(running, next_obs, obs), jnp.where(proceed, key, old_key), state)
@@ -330,12 +395,15 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         return Report(paused=state.paused, complete=jnp.all(done), steps=count)
 
     def resolve(carry: TrainCarry, decisions: Decisions) -> TrainCarry:
-        """Rewind where decided so (restore S_t_start, reset the plans); unpause the decided."""
+        """Rewind where decided so (restore S_t_start, reset the plans); with retry, take the
+        failed searches' environments back to the crashing step's start; unpause the decided."""
         traces["resolve"] += 1
         state = carry.explore
         rewind = decisions.rewind & decisions.decided & state.paused
         puzzle = state.puzzle
         row = state.episode % K
+        if retry:
+            carry, state = _retry(carry, decisions.decided & state.paused & ~rewind)
         if mfs_cfg.keep_crash_transitions:
             carry = carry.replace(buffer=_keep_dropped(carry.buffer, state, rewind, mfs_cfg.t_h))
         start = EnvState(sim=sim.SimState(pose=puzzle.pose, target=puzzle.target,
@@ -346,7 +414,7 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         length = decisions.plan_length
         plans = PlanBuffer(action=decisions.plan_action, length=length,
                            step=jnp.zeros_like(length), active=length > 0)
-        window = rewind & mfs_cfg.search_once_per_window
+        window = rewind & mfs_cfg.search_once_per_window & (mfs_cfg.search_window == "crash")
         state = state.replace(
             history=state.history.replace(t=jnp.where(rewind, puzzle.t_start - 1,
                                                       state.history.t)),
@@ -368,9 +436,9 @@ def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_e
         chunk = Chunk(transitions=transitions, sim=ep.sim, t=t, crashed=ep.crashed,
                       arrived=ep.arrived, shaping=ep.shaping, truncated=t == T - 1,
                       finite=state.finite)
-        counts = (state.hf_steps, jnp.sum(ep.from_plan, dtype=jnp.int32))
-        return (carry.replace(env_steps=carry.env_steps + T,
-                              explore=state.replace(hf_steps=jnp.int32(0))), chunk, counts)
+        counts = (state.hf_steps, jnp.sum(ep.from_plan, dtype=jnp.int32), state.gated_out)
+        state = state.replace(hf_steps=jnp.int32(0), gated_out=jnp.int32(0))
+        return carry.replace(env_steps=carry.env_steps + T, explore=state), chunk, counts
 
     return SeedRollout(init=init, go_on=go_on, step=step, report=report, resolve=resolve,
                        finish=finish)
@@ -385,6 +453,27 @@ class SeedRollout(NamedTuple):
     report: Callable  # loop, cycle, limit -> Report
     resolve: Callable  # carry, Decisions -> carry
     finish: Callable  # carry, cycle -> carry, Chunk, counts
+
+
+def _retry(carry: TrainCarry, retry) -> tuple[TrainCarry, MFSState]:
+    """The environments `retry` (E,) back at the state their crashing step started from, to
+    draw that step again: its transition is overwritten, the plans are as before it, and the
+    crashed vehicles are marked."""
+    state = carry.explore
+    puzzle, envs = state.puzzle, jnp.arange(retry.shape[0])
+    row = state.episode % state.episodes.action.shape[0]
+    at_t = lambda x: x[row, puzzle.t, envs]
+    back = EnvState(sim=jax.tree.map(at_t, state.episodes.sim), t=puzzle.t)
+    step, active = state.plans_before
+    per_vehicle = retry[:, None]
+    plans = state.plans.replace(step=jnp.where(per_vehicle, step, state.plans.step),
+                                active=jnp.where(per_vehicle, active, state.plans.active))
+    state = state.replace(
+        history=state.history.replace(t=jnp.where(retry, puzzle.t - 1, state.history.t)),
+        plans=plans, marked=state.marked | (per_vehicle & (puzzle.component >= 0)))
+    carry = carry.replace(env_state=_pick(retry, back, carry.env_state),
+                          obs=_pick(retry, at_t(state.episodes.obs), carry.obs))
+    return carry, state
 
 
 def _keep_dropped(buffer, state: MFSState, rewind, t_h: int):
@@ -411,9 +500,12 @@ class Tally(NamedTuple):
 
     hf_samples: np.ndarray  # (S,) HF steps simulated
     lf_samples: np.ndarray  # (S,) LF steps the searches spent
+    lf_samples_as_authors: np.ndarray  # (S,) those of each cycle's last search only
     puzzles_found: np.ndarray  # (S,) puzzles that started a search (or the expert)
+    puzzles_gated_out: np.ndarray  # (S,) puzzles whose crash the search gate let stand
     puzzles_solved: np.ndarray  # (S,) searches that found a plan
     rewinds: np.ndarray  # (S,) environment rewinds
+    retries: np.ndarray  # (S,) environments sent one step back after a failed search
     plan_transitions: np.ndarray  # (S,) stored vehicle transitions whose action was planned
 
     @staticmethod
@@ -442,13 +534,14 @@ class Solver:
     def __init__(self, sim_cfg: sim.SimConfig, mfs_cfg: MFSConfig):
         self.lf = sim_cfg.lf()
         self.search = mfs_cfg.search()
+        self.frozen = mfs_cfg.lf_neighbours == "frozen"
         spare = (os.cpu_count() or 1) - mfs_cfg.overlap_search  # the overlapped rollout keeps one
         self.workers = spare if mfs_cfg.workers < 0 else mfs_cfg.workers
         self.parallel_min = mfs_cfg.parallel_min
         self._pool = None
 
     def solve(self, puzzles) -> list:
-        tasks = [(p.pose, p.target) for p in puzzles]
+        tasks = [(p.pose, p.target, p.others if self.frozen else None) for p in puzzles]
         if self.workers < 2 or len(tasks) < self.parallel_min:
             return _solve_batch((tasks, self.lf, self.search))
         if self._pool is None:
@@ -479,9 +572,10 @@ class MFS(NamedTuple):
 
 
 def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
-             sac: SAC | None = None, expert: bool = False) -> MFS:
+             sac: SAC | None = None, expert: bool = False, cycles: int = 1) -> MFS:
     """Jit and vmap over seeds the functions of `make_rollout` (expert: act with
-    sac.act_mean of the expert's parameters instead of plans).
+    sac.act_mean of the expert's parameters instead of plans; cycles: the run's, for the
+    search gate).
 
     A chunk's while loop runs outside the vmap over seeds, each seed's step masking itself
     once it is done: a vmapped while loop would select between the old and the new carry every
@@ -489,7 +583,7 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
     """
     traces = Counter()
     seed = make_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
-                        traces)
+                        traces, cycles)
     horizon = mfs_cfg.plan_horizon(env.cfg.max_steps)
 
     def chunk(carry: TrainCarry, cycle, uniform, expert_params):
@@ -526,7 +620,7 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
     rewind = np.zeros((seeds, num_envs), bool)
     action = np.zeros((seeds, num_envs, mfs.horizon, n, 2), np.float32)
     length = np.zeros((seeds, num_envs, n), np.int32)
-    found, solved, lf = (np.zeros(seeds, np.int64) for _ in range(3))
+    found, solved, lf, last_lf = (np.zeros(seeds, np.int64) for _ in range(4))
     puzzles = [(s, p) for s in range(seeds) for p in extract_puzzles(
         jax.tree.map(lambda x: x[s], puzzle)._replace(found=paused[s]))]
     for s, _ in puzzles:
@@ -538,6 +632,7 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
     else:
         for (s, p), plan in zip(puzzles, solver.solve([p for _, p in puzzles])):
             lf[s] += plan.lf_steps
+            last_lf[s] = plan.lf_steps
             if plan.success:
                 solved[s] += 1
                 rewind[s, p.env] = True
@@ -546,10 +641,12 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
                 length[s, p.env, list(p.dep)] = len(steps)
     # a rewind resets all of the environment's plans: its failed components keep none
     length[~rewind] = 0
+    retries = paused & ~rewind if mfs.mfs_cfg.failed_search == "retry" else ~paused
     counts = {"puzzles_found": found, "puzzles_solved": solved, "lf_samples": lf,
-              "rewinds": rewind.sum(axis=1)}
+              "rewinds": rewind.sum(axis=1), "retries": retries.sum(axis=1)}
+    last = {"searched": found > 0, "lf_steps": last_lf}
     return Decisions(decided=paused, rewind=rewind, plan_action=action,
-                     plan_length=length), counts
+                     plan_length=length), counts, last
 
 
 def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, uniform,
@@ -568,10 +665,12 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
     timings = Counter() if timings is None else timings
     clock = time.perf_counter
     pending = None  # (paused (S, E), their puzzles) not decided yet
+    last_lf = np.zeros(carry.key.shape[0], np.int64)  # the cycle's last search, per seed
 
     def settle(carry, pending, tally):
         started = clock()
-        decisions, counts = decide(mfs, solver, *pending, mfs.mfs_cfg.expert_horizon)
+        decisions, counts, last = decide(mfs, solver, *pending, mfs.mfs_cfg.expert_horizon)
+        last_lf[last["searched"]] = last["lf_steps"][last["searched"]]
         timings["search"] += clock() - started
         started = clock()
         carry = mfs.resolve(carry, decisions)
@@ -598,8 +697,9 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
         if complete.all():
             break
     carry, chunk, counts = mfs.finish(carry, cycle_arg)
-    hf, planned = jax.device_get(counts)
-    return carry, chunk, tally.add(hf_samples=hf, plan_transitions=planned)
+    hf, planned, gated_out = jax.device_get(counts)
+    return carry, chunk, tally.add(hf_samples=hf, plan_transitions=planned,
+                                   puzzles_gated_out=gated_out, lf_samples_as_authors=last_lf)
 
 
 def load_expert(path: str, template):

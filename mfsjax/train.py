@@ -38,8 +38,8 @@ from mfsjax.sac import (SAC, AgentState, ReplayBuffer, SACConfig, Transition, Up
 Array = Any
 METHODS = ("sac", "mfs", "expert")
 EVAL_SEED = 7919  # the evaluation scenes: the same for every epoch, method and training seed
-COUNTS = ("hf_samples", "lf_samples", "puzzles_found", "puzzles_solved", "rewinds",
-          "plan_transitions", "data_cost_us", "data_cost_hf_ratio36", "lf_cost_share",
+COUNTS = ("hf_samples", "lf_samples", "lf_samples_as_authors", "puzzles_found",
+          "puzzles_gated_out", "puzzles_solved", "rewinds", "retries", "plan_transitions", "data_cost_us", "data_cost_hf_ratio36", "lf_cost_share",
           "lf_cost_share_ratio36")  # per epoch in results.json (cumulative, mean over seeds)
 
 
@@ -340,7 +340,8 @@ def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC, mfs_cfg):
         return None
     from mfsjax import mfs  # mfs builds on this module
     return mfs.make_mfs(env, explore_policy(sac), mfs_cfg or mfs.MFSConfig(),
-                        train_cfg.num_envs, sac, expert=train_cfg.method == "expert")
+                        train_cfg.num_envs, sac, expert=train_cfg.method == "expert",
+                        cycles=train_cfg.cycles)
 
 
 def seed_keys(train_cfg: TrainConfig):
@@ -528,7 +529,8 @@ def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],
         "scores_unshaped": [h["score_unshaped"] for h in history],
         **{name: [h[name] for h in history] for name in COUNTS},
         **{f"final_{name}_per_seed": history[-1][f"{name}_per_seed"] if history else []
-           for name in ("hf_samples", "lf_samples", "puzzles_found", "puzzles_solved")},
+           for name in ("hf_samples", "lf_samples", "lf_samples_as_authors", "puzzles_found",
+                        "puzzles_gated_out", "puzzles_solved")},
         "reaches_per_episode": float(per_vehicle(final.reaches).mean()),
         "crashes_per_episode": float(per_vehicle(final.crashes).mean()),
         "reaches_per_episode_by_vehicle": per_vehicle(final.reaches).tolist(),
@@ -553,9 +555,11 @@ def _config_record(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACC
 
 
 def _dynamics(config: dict) -> dict:
-    """The settings a resumed run must share (how long and how often to save may change)."""
-    train = {k: v for k, v in config["train"].items()
-             if k not in ("cycles", "checkpoint_every", "keep_checkpoints")}
+    """The settings a resumed run must share (how long and how often to save may change, but
+    not the cycles with a search gate, which fades over them)."""
+    gated = config.get("mfs", {}).get("search_decay", 0) > 0
+    free = ("checkpoint_every", "keep_checkpoints") + (() if gated else ("cycles",))
+    train = {k: v for k, v in config["train"].items() if k not in free}
     speed = ("workers", "parallel_min")  # how the searches run, not what they find
     mfs = {k: v for k, v in config.get("mfs", {}).items() if k not in speed}
     return {**config, "train": train, **({"mfs": mfs} if "mfs" in config else {})}

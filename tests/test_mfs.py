@@ -25,7 +25,8 @@ SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
 SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
 TRAIN = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
                     updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
-MFS_CFG = MFSConfig(overlap_search=True)  # the planted test covers the default, no overlap
+# every crash searched (no gate): the planted test covers the default, no overlap
+MFS_CFG = MFSConfig(overlap_search=True, search_decay=0.0)
 
 # the planted puzzle: two vehicles whose straight paths cross the origin at the same time
 T_PLANT = 40
@@ -62,7 +63,8 @@ def planted():
     chunk's puzzles decided before the next chunk (the other tests overlap the two)."""
     env = NavigationEnv(HF)
     rollout = make_mfs(env, to_first_target,
-                       MFSConfig(keep_crash_transitions=True, overlap_search=False), num_envs=1)
+                       MFSConfig(keep_crash_transitions=True, overlap_search=False,
+                                 search_decay=0.0), num_envs=1)
     batch = lambda x: jnp.asarray(x)[None, None]
     carry = TrainCarry(  # one seed, one environment
         agent=NoAgent(jnp.zeros(1)),
@@ -124,9 +126,9 @@ def reference(trainer, tmp_path_factory):
     decisions = []
 
     def recording(rollout, solver, paused, puzzle, horizon):
-        answer, counts = decide(rollout, solver, paused, puzzle, horizon)
+        answer, counts, last = decide(rollout, solver, paused, puzzle, horizon)
         decisions.append((paused, puzzle, answer))
-        return answer, counts
+        return answer, counts, last
 
     decide = mfs.decide
     run_dir = tmp_path_factory.mktemp("mfs")
@@ -287,7 +289,8 @@ def test_bad_settings_fail_naming_field_value_and_allowed(make, message):
 def test_a_process_pool_solves_as_this_process_does():
     cfg = sim.SimConfig(n_vehicles=3)
     keys = jax.random.split(jax.random.PRNGKey(3), 6)
-    puzzles = [Puzzle(0, 0, 7, (0, 1, 2), np.asarray(s.pose), np.asarray(s.target))
+    puzzles = [Puzzle(0, 0, 7, (0, 1, 2), np.asarray(s.pose), np.asarray(s.target),
+                      np.zeros((0, 2)))
                for s in (sim.crossing_scene(k, cfg) for k in keys)]
     serial = Solver(cfg, MFSConfig(workers=0)).solve(puzzles)
     pool = Solver(cfg, MFSConfig(workers=2, parallel_min=1))

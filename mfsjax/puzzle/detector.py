@@ -60,6 +60,7 @@ class Puzzle(NamedTuple):
     dep: tuple[int, ...]  # vehicle indices, ascending
     pose: np.ndarray  # (len(dep), 3) at t_start
     target: np.ndarray  # (len(dep), 2) at t_start
+    others: np.ndarray  # (n - len(dep), 2) the other vehicles' positions at t_start
 
 
 def init_history(state: SimState, t_h: int = T_H) -> History:
@@ -129,8 +130,10 @@ def extract_puzzles(flags: PuzzleFlags) -> list[Puzzle]:
     for index in map(tuple, np.argwhere(flags.found)):
         component = flags.component[index]
         for label in np.unique(component[component >= 0]):
-            dep = np.flatnonzero(component == label)
-            puzzles.append(Puzzle(env=int(index[-1]) if index else 0, t_start=int(flags.t_start[index]),
-                                  t=int(flags.t[index]), dep=tuple(int(i) for i in dep),
-                                  pose=flags.pose[index][dep], target=flags.target[index][dep]))
+            dep = component == label
+            puzzles.append(Puzzle(env=int(index[-1]) if index else 0,
+                                  t_start=int(flags.t_start[index]), t=int(flags.t[index]),
+                                  dep=tuple(int(i) for i in np.flatnonzero(dep)),
+                                  pose=flags.pose[index][dep], target=flags.target[index][dep],
+                                  others=flags.pose[index][~dep, :2]))
     return puzzles

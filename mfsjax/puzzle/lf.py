@@ -7,7 +7,9 @@ present. One vectorised `expand` per node then answers every child by table look
 crashes in the bare simulator iff some pair of free trajectories overlaps (the first overlap is
 the first crash), and without a crash its poses and arrivals are the free ones, so this is
 `mfsjax.sim.step` at the same fidelity (cfg.substeps sub-steps per step, events after each)
-repeated t_multi times; tests check it against np_step and the JAX step.
+repeated t_multi times; tests check it against np_step and the JAX step. Fixed obstacles
+(the puzzle's other vehicles frozen where they stood) act like walls: a trajectory that comes
+within 2 r of one crashes on its own.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ class Expansion(NamedTuple):
     queue: np.ndarray  # (k, A) each vehicle's actions (rows of ACTIONS) in preference order
     pose: np.ndarray  # (k, A, 3) pose after the t_multi steps (where it stopped if it arrived)
     arrived: np.ndarray  # (k, A) bool: reached its target within the t_multi steps
-    wall: list  # (k, A) nested list of bool: i under a crashes into a wall (cfg.walls only)
+    wall: list  # (k, A) nested list of bool: i under a crashes into a wall or an obstacle
     pair_crash: list  # [(i, j, flat)] for i < j: flat[a * A + b] = i under a meets j under b
 
 
@@ -49,28 +51,30 @@ def arc_table(cfg: SimConfig, t_multi: int):
 
 
 def expand(pose, target, vehicles, queue, cfg: SimConfig, t_multi: int,
-           margin: float = 0.0) -> Expansion:
+           margin: float = 0.0, obstacles=None) -> Expansion:
     """Simulate every queued action of each vehicle in `vehicles` from `pose` (n, 3).
 
     queue: (k, A) rows of ACTIONS per vehicle. All t_multi * cfg.substeps sub-steps of all
     actions are one vectorised evaluation of `arc_table` rotated into each vehicle's frame.
     margin (metres) makes the search cautious: a crash counts from 2 r + margin, an arrival
     only within reach_radius - margin, a wall margin early, so a plan survives replay in
-    float32; margin=0 is the simulator.
+    float32; margin=0 is the simulator. obstacles (m, 2): fixed discs of radius r.
     """
-    return expand_many([(pose, target, vehicles, queue)], cfg, t_multi, margin)[0]
+    return expand_many([(pose, target, vehicles, queue, obstacles)], cfg, t_multi, margin)[0]
 
 
 def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0,
                 n_actions: int = 6) -> list:
-    """`expand` of many nodes, (pose, target, vehicles, queue) each, possibly of different
-    puzzles; a queue None stands for the vehicles' preference queues of n_actions actions.
-    The nodes with the same number of vehicles are evaluated as one batch, element by element
-    the same arithmetic as one node alone."""
+    """`expand` of many nodes, (pose, target, vehicles, queue[, obstacles]) each, possibly of
+    different puzzles; a queue None stands for the vehicles' preference queues of n_actions
+    actions, obstacles None for none. The nodes with the same numbers of vehicles and
+    obstacles are evaluated as one batch, element by element the same arithmetic as one node
+    alone."""
     expansions = [None] * len(requests)
-    groups: dict[int, list[int]] = {}
-    for index, (_, _, vehicles, _) in enumerate(requests):
-        groups.setdefault(len(vehicles), []).append(index)
+    groups: dict[tuple[int, int], list[int]] = {}
+    obstacles = [_obstacles(request) for request in requests]
+    for index, request in enumerate(requests):
+        groups.setdefault((len(request[2]), len(obstacles[index])), []).append(index)
     for indices in groups.values():
         vehicles = [np.asarray(requests[i][2]) for i in indices]
         start = np.stack([np.asarray(requests[i][0], dtype=np.float64)[v]
@@ -82,16 +86,24 @@ def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0,
                      if any(q is None for q in given) else None)
         queue = np.stack([preferred[b] if q is None else np.asarray(q)
                           for b, q in enumerate(given)])  # (B, k, A)
-        pose, arrived, wall, pair_crash = _expand_batch(start, aim, queue, cfg, t_multi, margin)
+        fixed = np.stack([obstacles[i] for i in indices])  # (B, m, 2)
+        pose, arrived, wall, pair_crash = _expand_batch(start, aim, queue, fixed, cfg, t_multi,
+                                                        margin)
         for b, i in enumerate(indices):
             expansions[i] = Expansion(vehicles=vehicles[b], queue=queue[b], pose=pose[b],
                                       arrived=arrived[b], wall=wall[b], pair_crash=pair_crash[b])
     return expansions
 
 
-def _expand_batch(start, aim, queue, cfg: SimConfig, t_multi: int, margin: float):
-    """start (B, k, 3), aim (B, k, 2), queue (B, k, A) -> end poses (B, k, A, 3), arrived
-    (B, k, A), and per node the wall (k, A) and pair-crash lists of Expansion."""
+def _obstacles(request) -> np.ndarray:
+    fixed = request[4] if len(request) > 4 else None
+    return np.zeros((0, 2)) if fixed is None else np.asarray(fixed, dtype=np.float64)[:, :2]
+
+
+def _expand_batch(start, aim, queue, obstacles, cfg: SimConfig, t_multi: int, margin: float):
+    """start (B, k, 3), aim (B, k, 2), queue (B, k, A), obstacles (B, m, 2) -> end poses
+    (B, k, A, 3), arrived (B, k, A), and per node the wall (k, A) and pair-crash lists of
+    Expansion."""
     forward, left, turn = (table[queue] for table in arc_table(cfg, t_multi))  # (B, k, A, S)
     start, aim = start[:, :, None, None, :], aim[:, :, None, None, :]
     c, s = np.cos(start[..., 2]), np.sin(start[..., 2])
@@ -102,15 +114,20 @@ def _expand_batch(start, aim, queue, cfg: SimConfig, t_multi: int, margin: float
     arrived = reach.any(-1)
     last = np.where(arrived, reach.argmax(-1), size - 1)[..., None]  # sub-step it stops at
     presence = np.arange(size) <= last
+    threshold = (2 * cfg.vehicle_radius + margin) ** 2
     wall = np.zeros(queue.shape, dtype=bool)
     if cfg.walls:
         limit = cfg.arena_half_size - cfg.vehicle_radius - margin
         wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
+    if obstacles.shape[1]:
+        fixed = obstacles[:, None, None, None]  # (B, 1, 1, 1, m, 2)
+        near = ((x[..., None] - fixed[..., 0]) ** 2 + (y[..., None] - fixed[..., 1]) ** 2
+                < threshold).any(-1)  # (B, k, A, S)
+        wall = wall | np.any(presence & near, axis=-1)
     at_last = lambda a: np.take_along_axis(a, last, axis=-1)[..., 0]
     end = np.stack([at_last(x), at_last(y),
                     dynamics.wrap_angle(start[..., 0, 2] + at_last(turn))], axis=-1)
-    return end, arrived, wall.tolist(), _pair_crash(x, y, presence,
-                                                   (2 * cfg.vehicle_radius + margin) ** 2)
+    return end, arrived, wall.tolist(), _pair_crash(x, y, presence, threshold)
 
 
 @functools.cache

@@ -98,26 +98,28 @@ class _Node:
 
 
 def solve(pose, target, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
-          **options) -> Plan:
+          obstacles=None, **options) -> Plan:
     """Depth-first search for a crash-free plan that brings every vehicle to its target.
 
     pose (n, 3), target (n, 2) are the puzzle's vehicles at t_start; cfg is their LF
-    SimConfig (cfg.n_vehicles == n, usually `SimConfig(...).lf()`). options: the other
-    fields of SearchConfig.
+    SimConfig (cfg.n_vehicles == n, usually `SimConfig(...).lf()`). obstacles (m, 2): fixed
+    discs of the vehicles' radius a plan must not touch (the puzzle's other vehicles, frozen).
+    options: the other fields of SearchConfig.
     """
     n = cfg.n_vehicles
     if np.shape(pose) != (n, 3) or np.shape(target) != (n, 2):
         raise ValueError(f"pose {np.shape(pose)} and target {np.shape(target)}: allowed "
                          f"({n}, 3) and ({n}, 2) for cfg.n_vehicles={n}")
-    return solve_many([(pose, target)], cfg, t_multi, t_max, **options)[0]
+    return solve_many([(pose, target, obstacles)], cfg, t_multi, t_max, **options)[0]
 
 
 def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
                **options) -> list[Plan]:
-    """`solve` of many puzzles, (pose (n, 3), target (n, 2)) each with its own n (cfg's
-    n_vehicles is ignored): the searches advance in lockstep, the nodes they expand in one
-    round simulated as one batch, so a chunk's hundreds of puzzles cost a few hundred NumPy
-    calls rather than one per node. Each search takes the same steps as alone."""
+    """`solve` of many puzzles, (pose (n, 3), target (n, 2)[, obstacles (m, 2) or None]) each
+    with its own n (cfg's n_vehicles is ignored): the searches advance in lockstep, the nodes
+    they expand in one round simulated as one batch, so a chunk's hundreds of puzzles cost a
+    few hundred NumPy calls rather than one per node. Each search takes the same steps as
+    alone."""
     search = SearchConfig(t_multi=t_multi, t_max=t_max, **options)
     plans: list[Plan | None] = [None] * len(puzzles)
     searches, pending = {}, {}  # index -> its search; index -> its expansion request
@@ -129,13 +131,17 @@ def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
             plans[index] = stop.value
             pending.pop(index, None)
 
-    for index, (pose, target) in enumerate(puzzles):
+    for index, (pose, target, *fixed) in enumerate(puzzles):
         pose = np.asarray(pose, dtype=np.float64)
         target = np.asarray(target, dtype=np.float64)
         if pose.ndim != 2 or pose.shape[1] != 3 or target.shape != (len(pose), 2):
             raise ValueError(f"puzzle {index}: pose {pose.shape} and target {target.shape}: "
                              f"allowed (n, 3) and (n, 2)")
-        searches[index] = _search(pose, target, search)
+        obstacles = fixed[0] if fixed and fixed[0] is not None else np.zeros((0, 2))
+        obstacles = np.asarray(obstacles, dtype=np.float64)
+        if obstacles.ndim != 2 or obstacles.shape[1] < 2:
+            raise ValueError(f"puzzle {index}: obstacles {obstacles.shape}: allowed (m, 2)")
+        searches[index] = _search(pose, target, search, obstacles[:, :2])
         advance(index, None)
     while pending:
         requests = list(pending.items())
@@ -146,10 +152,10 @@ def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
     return plans
 
 
-def _search(pose, target, search: SearchConfig):
+def _search(pose, target, search: SearchConfig, obstacles):
     """The search of one puzzle as a generator: it yields each node's expansion request
-    (pose, target, vehicles, None for the preference queues), is sent the Expansion, and
-    returns the Plan."""
+    (pose, target, vehicles, None for the preference queues, obstacles), is sent the
+    Expansion, and returns the Plan."""
     n, t_multi, t_max = len(pose), search.t_multi, search.t_max
     max_depth = math.inf if search.horizon is None else search.horizon // t_multi
     root = _Node(pose, np.ones(n, dtype=bool), 0, None)
@@ -163,7 +169,7 @@ def _search(pose, target, search: SearchConfig):
             if node.depth >= max_depth:
                 stack.pop()
                 continue
-            node.expansion = yield _request(node, target)
+            node.expansion = yield _request(node, target, obstacles)
             _set_order(node, search)
             nodes += 1
         positions = _next_child(node)
@@ -200,10 +206,10 @@ def _search(pose, target, search: SearchConfig):
     return Plan(False, np.zeros((0, n, 2)), lf_steps, nodes, deepest, trace)
 
 
-def _request(node: _Node, target) -> tuple:
+def _request(node: _Node, target, obstacles) -> tuple:
     """The node's expansion request for `expand_many`: its active vehicles, their preference
-    queues."""
-    return node.pose, target, np.flatnonzero(node.active), None
+    queues, the fixed obstacles."""
+    return node.pose, target, np.flatnonzero(node.active), None, obstacles
 
 
 def _set_order(node: _Node, search: SearchConfig) -> None:
