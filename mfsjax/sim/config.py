@@ -6,6 +6,8 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+OBSERVATIONS = ("proximity", "range")
+
 
 def _require(ok: bool, field: str, value, allowed: str) -> None:
     if not ok:
@@ -39,6 +41,7 @@ class SimConfig:
     r_crash: float = -10.0
     progress_coef: float = 1.0  # potential shaping: coef * (previous - new distance to target)
     min_target_distance: float = 0.6  # scene generators keep each target this far from its vehicle
+    observation: str = "proximity"  # or "range": target and ranges in metres (authors' code)
 
     def __post_init__(self) -> None:
         ints = ("n_vehicles", "n_laser", "obs_laser_dim", "substeps", "max_steps")
@@ -51,6 +54,8 @@ class SimConfig:
         _require(self.substeps >= 1, "substeps", self.substeps, ">= 1")
         _require(self.max_steps >= 1, "max_steps", self.max_steps, ">= 1")
         _require(isinstance(self.walls, bool), "walls", self.walls, "True or False")
+        _require(self.observation in OBSERVATIONS, "observation", self.observation,
+                 f"one of {OBSERVATIONS}")
         positive = ("laser_range", "vehicle_radius", "reach_radius", "dt", "v_max", "wheelbase",
                     "arena_half_size")
         for name in positive:

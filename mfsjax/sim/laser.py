@@ -94,17 +94,21 @@ def _fill_block(ranges, cfg: SimConfig):
 
 
 def observe(state: SimState, cfg: SimConfig, xp=jnp):
-    """(..., n, 2 + obs_laser_dim) per-vehicle observation, about [-1, 1].
+    """(..., n, 2 + obs_laser_dim) per-vehicle observation.
 
-    The target in the vehicle's frame (x ahead, y left) divided by the arena side, then the
-    laser block as proximity, 1 - range / laser_range: 0 where a ray sees nothing, so the
-    (mostly empty) block does not drown the two target inputs; with fewer rays than slots each
-    reading is repeated, with no rays the block is constant 0 (paper footnote 1), so one policy
-    fits every level.
+    cfg.observation "proximity" (about [-1, 1]): the target in the vehicle's frame (x ahead,
+    y left) divided by the arena side, then the laser block as proximity, 1 - range /
+    laser_range: 0 where a ray sees nothing, so the (mostly empty) block does not drown the
+    two target inputs. "range" (the authors' layout): the target in metres and the ranges in
+    metres, laser_range where nothing is seen. With fewer rays than slots each reading is
+    repeated; with no rays the block is constant (nothing seen, paper footnote 1), so one
+    policy fits every level.
     """
-    local = target_in_vehicle_frame(state, xp) / (2 * cfg.arena_half_size)
-    if cfg.n_laser == 0:
-        block = xp.zeros(local.shape[:-1] + (cfg.obs_laser_dim,), dtype=local.dtype)
-    else:
-        block = 1 - _fill_block(lidar(state, cfg, xp), cfg) / cfg.laser_range
-    return xp.concatenate([local, block.astype(local.dtype)], axis=-1)
+    local = target_in_vehicle_frame(state, xp)
+    shape = local.shape[:-1] + (cfg.obs_laser_dim,)
+    ranges = (xp.full(shape, cfg.laser_range, dtype=local.dtype) if cfg.n_laser == 0
+              else _fill_block(lidar(state, cfg, xp), cfg).astype(local.dtype))
+    if cfg.observation == "range":
+        return xp.concatenate([local, ranges], axis=-1)
+    block = 1 - ranges / cfg.laser_range
+    return xp.concatenate([local / (2 * cfg.arena_half_size), block], axis=-1)
