@@ -1,4 +1,4 @@
-"""Wall time per training cycle of the mfs method beside sac's, in the same process (issue 5.7).
+"""Wall time per training cycle of the mfs method beside sac's, in the same process.
 
     python -m benchmarks.mfs_bench                     # E = 1 (the paper) and E = 1024
     python -m benchmarks.mfs_bench --envs 1 --cycles 10

@@ -39,7 +39,7 @@ LASER_LEVELS = (0, 8, 32, 128)
 ENV_COUNTS = (1, 64, 1024, 4096)
 HF_SUBSTEPS = 10
 PAPER_EPISODE_SECONDS = {0: 6.11 / 36, 8: 6.11 / 7, 32: None, 128: 6.11}  # paper Fig. 9
-TARGET_VEHICLE_STEPS = 3_000_000  # issue 2, at E=4096, 4 vehicles, 128 rays
+TARGET_VEHICLE_STEPS = 3_000_000  # the speed goal at E=4096, 4 vehicles, 128 rays
 TARGET_SPEEDUP = 100
 DEFAULT_OUT = Path(__file__).parent / "results" / "sim_bench.json"
 
@@ -340,7 +340,8 @@ def fidelity_cost_table(costs: list[dict]) -> str:
 
 
 def target_check(rows: list[Row]) -> dict:
-    """Issue 2's targets at E=4096, 4 vehicles, 128 rays, HF sub-steps."""
+    """The speed goals (vehicle-steps/s, speed-up over the NumPy loop) at E=4096, 4 vehicles,
+    128 rays, HF sub-steps."""
     (row,) = [r for r in rows if (r.n_envs, r.n_laser, r.substeps) == (4096, 128, HF_SUBSTEPS)
               ] or [None]
     if row is None:

@@ -1,4 +1,4 @@
-"""Train SAC on the HF simulator with the paper's protocol (SPEC §7): curves, checkpoints.
+"""Train one method (sac, mfs or expert) with the paper's protocol: curves, checkpoints, actors.
 
 `python -m experiments.run experiment=train [method=sac|mfs|expert] [seeds=N] [train.cycles=...]
 [mfs.t_max=...]` leaves metrics.jsonl, results.json, scores.png, checkpoints/ and the final

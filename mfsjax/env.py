@@ -1,4 +1,4 @@
-"""The RL environment on the simulator, in the gymnax 1.0 calling convention (SPEC §1).
+"""The RL environment on the simulator, in the gymnax 1.0 calling convention.
 
 A continuing task inside a time-limited episode, as in the authors' code: a vehicle that
 reaches its target gets a new random target and carries on, a vehicle that crashes is put

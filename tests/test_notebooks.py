@@ -1,4 +1,4 @@
-"""Every notebook in notebooks/ runs top to bottom without an error (SPEC §9)."""
+"""Every notebook in notebooks/ runs top to bottom without an error."""
 
 from pathlib import Path
 

@@ -1,4 +1,4 @@
-"""Soft actor-critic in JAX (SPEC §6): shared decentralised actor, twin critics, learned
+"""Soft actor-critic in JAX: shared decentralised actor, twin critics, learned
 temperature, a device replay buffer, and K updates fused in one compiled call."""
 
 from mfsjax.sac.agent import SAC, AgentState, UpdateMetrics, make_sac, polyak

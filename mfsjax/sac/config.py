@@ -22,7 +22,7 @@ def _is_real(value) -> bool:
 
 @dataclass(frozen=True)
 class SACConfig:
-    """Soft actor-critic settings (SPEC §6); the defaults are the paper preset.
+    """Soft actor-critic settings; the defaults are the paper preset.
 
     Shapes and counts (hidden, batch_size, buffer_size) fix compiled shapes, so the config is a
     static argument. buffer_size counts per-vehicle transitions (one environment step of n

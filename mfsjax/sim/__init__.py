@@ -1,4 +1,4 @@
-"""The multi-vehicle simulator at switchable fidelity (SPEC §1): pure functions on SimState.
+"""The multi-vehicle simulator at switchable fidelity: pure functions on SimState.
 
 Every function is jit-able with the config static (`jax.jit(step, static_argnames="cfg")`),
 vmap-able over environments and scan-able over time. `numpy_sim` is the host twin.

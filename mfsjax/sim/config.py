@@ -16,7 +16,7 @@ def _require(ok: bool, field: str, value, allowed: str) -> None:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Scene and fidelity settings of the multi-vehicle simulator (SPEC §1).
+    """Scene and fidelity settings of the multi-vehicle simulator.
 
     The defaults are the `paper` preset (values read from the authors' public code) at high
     fidelity. Fidelity is the pair (n_laser, substeps); `hf()` and `lf()` give the two levels of
