@@ -1,6 +1,6 @@
 """SAC update throughput (ours beside sbx's, same machine, same run) and the whole cycle's rate.
 
-    python -m benchmarks.sac_bench            # about two minutes on 2 cores
+    python -m benchmarks.sac_bench            # a few minutes on 2 cores
     python -m benchmarks.sac_bench --quick    # one round of one second each
 
 Updates: batch 256, observation 130, action 2, twin critics, learned temperature, on a full

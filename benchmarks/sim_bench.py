@@ -11,7 +11,7 @@ large E it times --numpy-envs of them and scales (its rate per vehicle does not 
 VMAS runs its own navigation scenario (holonomic agents, 2 physics sub-steps fixed by the
 scenario, a lidar of the same rays, range and disc radius) with a naive go-to-goal action, on
 --vmas-threads torch threads (default 1: on a shared 2-core machine torch's two OpenMP
-threads were measured up to 10x slower than one, and erratic). Other load on the machine
+threads were slower than one, and erratic; docs/performance.md). Other load on the machine
 slows every column: the output records the load average.
 Prints tables and writes JSON (default benchmarks/results/sim_bench.json).
 """
@@ -85,7 +85,7 @@ def make_rollout(cfg: sim.SimConfig, steps: int) -> Callable[[sim.SimState], tup
     The observation is carried from step to step, as a policy loop carries it to its next
     action, so it is built in full every step; returns the last observations and the summed
     rewards. (Reducing each observation to a checksum instead lets XLA fuse the laser block's
-    gather into the reduction and recompute the rays per slot: ~10x slower at 8 and 32 rays.)
+    gather into the reduction and recompute the rays per slot, which is much slower.)
     """
     def one_env(state):
         def body(carry, _):

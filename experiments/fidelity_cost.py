@@ -44,7 +44,7 @@ class Config(ExperimentConfig):
     cycles: int = 1000
     episodes: int = 100  # naive episodes timed per fidelity (paper: 100)
     numpy_episodes: int = 100  # of them, how many the NumPy loop times (scaled to episodes)
-    repeats: int = 11  # JAX timing: median of this many (one 100-episode pass is ~0.05 s)
+    repeats: int = 11  # JAX timing: median of this many (one 100-episode pass is short)
     train: bool = True  # false: the cost part alone (e.g. again on a quiet machine)
     plot: bool = True
 

@@ -83,8 +83,8 @@ def laser_block_index(cfg: SimConfig) -> np.ndarray:
 def _fill_block(ranges, cfg: SimConfig):
     """(..., n, obs_laser_dim) from (..., n, n_laser): slot k holds ray laser_block_index[k].
 
-    A product with a constant 0/1 matrix, exact for finite ranges: XLA's CPU gather and
-    broadcast-reshape variants cost twice as much here.
+    A product with a constant 0/1 matrix, exact for finite ranges: on XLA's CPU it is cheaper
+    than a gather or a broadcast-reshape (docs/performance.md).
     """
     if cfg.n_laser == cfg.obs_laser_dim:
         return ranges

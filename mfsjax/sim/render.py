@@ -143,7 +143,7 @@ def save_episode(states: SimState, cfg: SimConfig, path, infos: StepInfo | None 
     frames = states.pose.shape[0]
     crashed, arrived = episode_flags(infos) if infos is not None else (None, None)
     figure = Figure(figsize=(4, 4.2), dpi=dpi)
-    ax = figure.add_axes((0.01, 0.01, 0.98, 0.92))  # fixed layout, no ticks: 3x faster frames
+    ax = figure.add_axes((0.01, 0.01, 0.98, 0.92))  # fixed layout, no ticks: faster frames
 
     def draw(t):
         ax.clear()
