@@ -9,7 +9,6 @@ dir>/actor.msgpack` is the paper's well-trained expert policy method.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +26,6 @@ class Config(ExperimentConfig):
 
 
 def run(cfg, run_dir: Path) -> dict:
-    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax's INFO lines, one per save
     sim_cfg = to_dataclass(SimConfig, cfg.sim)
     sac_cfg = to_dataclass(SACConfig, cfg.agent)
     train_cfg = train_config(cfg)

@@ -6,7 +6,10 @@ their trainers compile the same functions (data_cost's sac is fidelity_cost's 8-
 and compiling is most of their time.
 """
 
+import contextlib
+import io
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -17,6 +20,7 @@ import pytest
 from hydra import compose, initialize
 
 from experiments import data_cost
+from experiments import run as runner
 from experiments.conf import register
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,6 +114,34 @@ def test_data_cost_resummarised_from_its_results_json(runs, capsys):
     with pytest.raises(SystemExit):
         data_cost.main([str(run_dir / "results.json"), "--fractions", "1.5"])
     assert "--fractions [1.5] is invalid: allowed numbers in (0, 1]" in capsys.readouterr().err
+
+
+def test_console_is_quiet_and_run_log_keeps_everything(tmp_path, monkeypatch):
+    """Handlers as Hydra sets them up (console and run.log at INFO): after quiet_console the
+    console shows warnings only, run.log also the INFO logging and what the experiment prints."""
+    root = logging.getLogger()
+    console_text, printed = io.StringIO(), io.StringIO()
+    console, file = logging.StreamHandler(console_text), logging.FileHandler(tmp_path / "run.log")
+    monkeypatch.setattr(root, "handlers", [console, file])
+    level = root.level
+    root.setLevel(logging.INFO)
+    try:
+        runner.quiet_console()
+        logging.getLogger("absl").info("orbax saves a checkpoint")
+        logging.getLogger("jax._src.xla_bridge").info("no TPU backend")
+        logging.getLogger("absl").warning("a real problem")
+        with contextlib.redirect_stdout(runner._LogLines(printed)):
+            print("| method | score |")
+            print("results in", tmp_path)
+    finally:
+        logging.captureWarnings(False)
+        root.setLevel(level)
+        file.close()
+    assert console_text.getvalue().splitlines() == ["a real problem"]
+    assert printed.getvalue() == f"| method | score |\nresults in {tmp_path}\n"
+    log = (tmp_path / "run.log").read_text().splitlines()
+    assert log == ["orbax saves a checkpoint", "no TPU backend", "a real problem",
+                   "| method | score |", f"results in {tmp_path}"]
 
 
 def compose_run(experiment, overrides):
