@@ -1,0 +1,207 @@
+"""What the authors' code does beyond Algorithm 1: the fading search gate, retry after a failed
+search, frozen neighbours in the search, the presets; checked against exact counts of the
+rollout, a replay of the plan in the NumPy simulator and the planted puzzle of test_mfs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hydra import compose, initialize
+
+from experiments.conf import MFS_PRESETS, register, to_dataclass
+from mfsjax import mfs, sim
+from mfsjax.env import EnvState, NavigationEnv
+from mfsjax.mfs import MFSConfig, Solver, Tally, make_mfs, run_cycle
+from mfsjax.puzzle import solve
+from mfsjax.sac import SACConfig, buffer_init
+from mfsjax.train import TrainCarry, TrainConfig, make_trainer, seed_keys, train
+from tests.test_mfs import HF, PLANT, T_PLANT, NoAgent, naive_hf_run, to_first_target
+
+SIM2 = sim.SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20,
+                      arena_half_size=1.0)  # no walls, a small arena: crashes are frequent
+SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
+
+
+def test_the_gate_fades_as_the_authors_schedule():
+    p = lambda fraction: float(mfs.search_probability(11.513, fraction * 1000, 1000))
+    assert p(0) == 1.0
+    for fraction, expected in ((0.2, 0.1), (0.4, 0.01), (1.0, 1e-5)):
+        assert p(fraction) == pytest.approx(expected, rel=1e-3)
+    mean = np.mean([p(c / 1000) for c in range(1000)])
+    assert mean == pytest.approx(0.087, abs=1e-3)
+
+
+def test_the_gate_draws_are_seeded_and_pass_at_the_probability():
+    key = jax.random.PRNGKey(5)
+    gate = mfs.search_gate(key, 200, 1000, 11.513, 20_000)
+    np.testing.assert_array_equal(gate, mfs.search_gate(key, 200, 1000, 11.513, 20_000))
+    draws = np.asarray(jax.random.uniform(key, (20_000,)))
+    np.testing.assert_array_equal(gate, draws < np.exp(-11.513 * 0.2))
+    passed = int(gate.sum())
+    assert abs(passed - 2000) < 5 * np.sqrt(20_000 * 0.1 * 0.9)
+
+
+@pytest.fixture(scope="module")
+def closed_gate():
+    """Four cycles of uniform actions in 16 environments of 2 vehicles: the gate is open at
+    cycle 0 and, with search_decay 50, closed from cycle 1 (p < 4e-6)."""
+    cfg = MFSConfig(search_decay=50.0, run_ahead=0, workers=0)
+    train_cfg = TrainConfig(method="mfs", cycles=4, eval_every=2, steps_per_cycle=20,
+                            num_envs=16, checkpoint_every=0)
+    trainer = make_trainer(train_cfg, SIM2, SAC_CFG, mfs_cfg=cfg)
+    carry = trainer.init(seed_keys(train_cfg))
+    solver, tally, per_cycle = Solver(SIM2, cfg), Tally.zeros(1), []
+    for cycle in range(4):
+        before = tally
+        carry, chunk, tally = run_cycle(trainer.mfs, solver, carry, cycle, jnp.asarray(True),
+                                        None, tally)
+        delta = {name: int(getattr(tally, name)[0] - getattr(before, name)[0])
+                 for name in Tally._fields}
+        per_cycle.append((delta, jax.tree.map(lambda x: np.asarray(x)[0], chunk)))
+    return per_cycle
+
+
+def test_a_closed_gate_stores_every_crash_and_counts_it_gated_out(closed_gate):
+    first, _ = closed_gate[0]
+    assert first["puzzles_gated_out"] == 0  # p = 1
+    gated = 0
+    for delta, chunk in closed_gate[1:]:
+        crash_steps = int(chunk.crashed.any(axis=-1).sum())  # two vehicles: one puzzle each
+        assert delta["puzzles_found"] == 0 and delta["rewinds"] == 0
+        assert delta["puzzles_gated_out"] == crash_steps
+        assert delta["hf_samples"] == SIM2.max_steps * 16  # nothing re-simulated
+        crashed = chunk.crashed.any(axis=-1)
+        assert (chunk.transitions.reward[crashed].min(axis=-1) <= SIM2.r_crash + 1).all()
+        gated += crash_steps
+    assert gated > 0
+
+
+def planted_cycle(cfg: MFSConfig):
+    """One cycle of the planted scene (test_mfs) under cfg."""
+    env = NavigationEnv(HF)
+    rollout = make_mfs(env, to_first_target, cfg, num_envs=1)
+    batch = lambda x: jnp.asarray(x)[None, None]
+    carry = TrainCarry(
+        agent=NoAgent(jnp.zeros(1)),
+        buffer=jax.tree.map(lambda x: x[None], buffer_init(100, env.obs_dim, 2)),
+        env_state=EnvState(sim=jax.tree.map(batch, PLANT), t=batch(0)),
+        obs=batch(sim.observe(PLANT, HF)), key=jax.random.PRNGKey(0)[None],
+        env_steps=jnp.zeros(1, jnp.int32))
+    carry = carry.replace(explore=rollout.init(carry))
+    carry, chunk, tally = run_cycle(rollout, Solver(HF, cfg), carry, 0, jnp.asarray(False),
+                                    None, tally=Tally.zeros(1))
+    return carry, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
+
+
+def test_retry_goes_one_step_back_and_its_mark_is_spent_once():
+    # t_max 2: one child, no plan can reach the targets, so every search fails
+    cfg = MFSConfig(failed_search="retry", t_max=2, search_decay=0.0, workers=0)
+    carry, chunk, tally = planted_cycle(cfg)
+    states, crash = naive_hf_run(PLANT, T_PLANT)
+    assert crash == 8
+    assert tally.puzzles_solved[0] == 0 and tally.rewinds[0] == 0
+    assert tally.retries[0] == tally.puzzles_found[0] >= 1
+    # each retry re-simulates one step; the deterministic policy crashes again and, the
+    # vehicles being marked, that crash stands and is stored
+    assert tally.hf_samples[0] == T_PLANT + tally.retries[0]
+    assert chunk.crashed[crash, 0].all()
+    np.testing.assert_allclose(chunk.sim.pose[crash, 0], states[crash].pose, atol=1e-5)
+    assert (chunk.transitions.reward[crash, 0] <= HF.r_crash + 1).all()
+    assert not np.asarray(carry.explore.marked).any()  # spent by that crash
+
+
+def test_stand_keeps_the_failed_search_crash_without_a_step_back():
+    cfg = MFSConfig(t_max=2, search_decay=0.0, workers=0)
+    _, chunk, tally = planted_cycle(cfg)
+    assert tally.retries[0] == 0 and tally.hf_samples[0] == T_PLANT
+    assert chunk.crashed[8, 0].all()
+
+
+def replay(pose, target, actions, obstacle, cfg):
+    """The plan of vehicle 0 in the NumPy simulator with a parked vehicle at `obstacle`:
+    whether it crashes into it."""
+    state = sim.np_make_state(np.array([pose, [*obstacle, 0.0]]),
+                              np.array([target, [1.9, -1.9]]))
+    for action in actions:
+        state, events = sim.np_step(state, np.array([action[0], [0.0, 0.0]]), cfg)
+        if events.crashed.any():
+            return True
+        if events.arrived[0]:
+            return False
+    return False
+
+
+def test_frozen_neighbours_block_a_plan_through_them():
+    lf = HF.replace(n_vehicles=1).lf()
+    pose, target = np.array([-1.0, 0.0, 0.0]), np.array([1.0, 0.0])
+    obstacle = np.array([0.0, 0.2])  # within 2 r of the straight path
+    free = solve(pose[None], target[None], lf, 2, 400)
+    blocked = solve(pose[None], target[None], lf, 2, 400, obstacles=obstacle[None])
+    assert free.success and blocked.success
+    two = HF.replace(n_vehicles=2).lf()
+    assert replay(pose, target, free.actions, obstacle, two)  # straight through it
+    assert not replay(pose, target, blocked.actions, obstacle, two)  # around it
+    assert blocked.lf_steps > free.lf_steps
+
+
+def test_the_solver_passes_the_other_vehicles_only_when_frozen():
+    from mfsjax.puzzle import Puzzle
+    pose, target = np.array([[-1.0, 0.0, 0.0]]), np.array([[1.0, 0.0]])
+    puzzle = Puzzle(0, 0, 7, (0,), pose, target, np.array([[0.0, 0.2]]))
+    absent, frozen = (Solver(HF, MFSConfig(lf_neighbours=mode, workers=0, t_max=400))
+                      .solve([puzzle])[0] for mode in ("absent", "frozen"))
+    alone = solve(pose, target, HF.replace(n_vehicles=1).lf(), 2, 400)
+    assert absent.lf_steps == alone.lf_steps and frozen.lf_steps > alone.lf_steps
+
+
+GATED = MFSConfig(search_decay=1.0, search_window="start", failed_search="retry",
+                  lf_neighbours="frozen", open_loop_plans=True, n_actions=3, drop_undo=True,
+                  workers=0)
+TRAIN3 = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
+                     updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
+SIM3 = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
+
+
+def test_a_gated_authors_run_resumes_exactly(tmp_path):
+    trainer = make_trainer(TRAIN3, SIM3, SAC_CFG, mfs_cfg=GATED)
+    whole, carry = train(TRAIN3, SIM3, SAC_CFG, progress=False, trainer=trainer,
+                         mfs_cfg=GATED)
+    assert whole["puzzles_gated_out"][-1] > 0 and whole["puzzles_found"][-1] > 0
+    train(TRAIN3, SIM3, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False,
+          trainer=trainer, mfs_cfg=GATED)
+    resumed, carry_resumed = train(TRAIN3, SIM3, SAC_CFG, run_dir=tmp_path, resume=True,
+                                   progress=False, trainer=trainer, mfs_cfg=GATED)
+    for key in ("scores", "hf_samples", "lf_samples", "lf_samples_as_authors",
+                "puzzles_found", "puzzles_gated_out", "retries"):
+        assert resumed[key] == whole[key], key
+    jax.tree.map(np.testing.assert_array_equal, carry_resumed, carry)
+    assert whole["lf_samples_as_authors"][-1] <= whole["lf_samples"][-1]
+
+
+def compose_mfs(overrides):
+    register()
+    with initialize(version_base=None, config_path=None):
+        return to_dataclass(MFSConfig, compose(config_name="run", overrides=overrides).mfs)
+
+
+def test_the_presets_compose_and_fields_override_them():
+    assert compose_mfs(["mfs=paper"]) == MFSConfig(search_decay=0.0)
+    authors = compose_mfs(["mfs=authors"])
+    assert authors == MFSConfig(**MFS_PRESETS["authors"])
+    assert (authors.failed_search, authors.lf_neighbours, authors.n_actions) == (
+        "retry", "frozen", 3)
+    assert compose_mfs(["mfs=authors", "mfs.search_decay=0"]) == authors.replace(
+        search_decay=0.0)
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: MFSConfig(search_decay=-1.0), "MFSConfig.search_decay=-1.0 is invalid"),
+    (lambda: MFSConfig(failed_search="again"),
+     "MFSConfig.failed_search='again' is invalid: allowed one of ('stand', 'retry')"),
+    (lambda: MFSConfig(lf_neighbours="moving"), "MFSConfig.lf_neighbours='moving' is invalid"),
+    (lambda: MFSConfig(search_window="end"), "MFSConfig.search_window='end' is invalid"),
+    (lambda: sim.SimConfig(observation="raw"), "SimConfig.observation='raw' is invalid"),
+])
+def test_bad_authors_settings_fail_naming_the_field(make, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        make()
