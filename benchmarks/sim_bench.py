@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.tables import markdown_table
 from mfsjax import sim
 
 N_VEHICLES = 4
@@ -283,13 +284,6 @@ def write_report(path: Path, report: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1, default=str))
     print(f"\nwrote {path}")
-
-
-def markdown_table(header: list[str], lines: list[list[str]]) -> str:
-    widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(header)]
-    row = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths)) + " |"
-    return "\n".join([row(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|",
-                      *map(row, lines)])
 
 
 def throughput_table(rows: list[Row]) -> str:

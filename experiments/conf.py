@@ -32,7 +32,8 @@ from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig
 
-EXPERIMENTS = ("demo", "train", "dfs_table", "fidelity_cost", "data_cost", "compare")
+EXPERIMENTS = ("demo", "train", "dfs_table", "fidelity_cost", "data_cost", "compare",
+               "crash_puzzles")
 MFS_PRESETS = {
     "paper": {"search_decay": 0.0},
     "authors": {"search_decay": 11.513, "search_window": "start", "failed_search": "retry",

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.sim_bench import markdown_table
 from experiments.conf import ExperimentConfig, to_dataclass, train_config
+from experiments.tables import markdown_table
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig

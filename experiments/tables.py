@@ -1,0 +1,9 @@
+"""Plain-text tables the experiments and benchmarks print."""
+
+
+def markdown_table(header: list[str], lines: list[list[str]]) -> str:
+    """A right-aligned markdown table of string cells."""
+    widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(header)]
+    row = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths)) + " |"
+    return "\n".join([row(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|",
+                      *map(row, lines)])
