@@ -171,7 +171,8 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
             "hf_samples": float(hf[-1].mean()),
             "hf_samples_stored": base.cycles * base.steps_per_cycle * base.num_envs,
             **{name: _final(result.get(name)) for name in (
-                "lf_samples", "puzzles_found", "puzzles_solved", "rewinds", "plan_transitions",
+                "lf_samples", "lf_samples_as_authors", "puzzles_found", "puzzles_gated_out",
+                "puzzles_solved", "rewinds", "retries", "plan_transitions",
                 "lf_cost_share", "lf_cost_share_ratio36", "data_cost_us",
                 "data_cost_hf_ratio36")},
             "costs": result.get("costs"), "actor": result.get("actor"),
@@ -226,19 +227,23 @@ def _final(value):
 def tables(results: dict) -> str:
     p = results["protocol"]
     fmt = lambda x, spec=".1f": "-" if x is None else format(x, spec)
-    header = ["method", "final score", "unshaped", "HF samples", "LF samples",
-              "puzzles found / solved", "LF cost share (ours / ratio 36)", "train s"]
+    header = ["method", "final score", "unshaped", "HF samples", "LF samples (as authors)",
+              "puzzles found / gated out / solved", "eval reaches / crashes",
+              "LF cost share (ours / ratio 36)", "train s"]
     lines = []
     for method, m in results["methods"].items():
         lines.append([method, f"{m['final_score']:.1f} +- {m['final_score_std']:.1f}",
                       f"{m['final_score_unshaped']:.1f}", f"{m['hf_samples']:.0f}",
-                      fmt(m["lf_samples"], ".0f"),
-                      f"{fmt(m['puzzles_found'], '.0f')} / {fmt(m['puzzles_solved'], '.0f')}",
+                      f"{fmt(m['lf_samples'], '.0f')} ({fmt(m.get('lf_samples_as_authors'), '.0f')})",
+                      f"{fmt(m['puzzles_found'], '.0f')} / "
+                      f"{fmt(m.get('puzzles_gated_out'), '.0f')} / "
+                      f"{fmt(m['puzzles_solved'], '.0f')}",
+                      f"{m['reaches_per_episode']:.2f} / {m['crashes_per_episode']:.2f}",
                       f"{fmt(m['lf_cost_share'], '.2e')} / "
                       f"{fmt(m['lf_cost_share_ratio36'], '.2e')}", f"{m['wall_time_s']:.0f}"])
     paper = results["paper"]
     lines.append(["paper sac / mfs", f"{paper['sac_final_score']}", "-",
-                  f"{paper['hf_samples']}", f"{paper['lf_samples']:.0f}", "-",
+                  f"{paper['hf_samples']}", f"- ({paper['lf_samples']:.0f})", "-", "-",
                   f"- / {paper['lf_cost_share_ratio36']:.1e}", "-"])
     parts = [f"{p['seeds']} seeds x {p['cycles']} cycles ({p['steps_per_cycle']} HF steps, "
              f"{p['updates_per_cycle']} updates each; E = {p['num_envs']}), {p['n_vehicles']} "
@@ -287,19 +292,50 @@ def plot(results: dict, runs: dict, run_dir: Path) -> list[str]:
     return [str(run_dir / "data_cost.png"), str(run_dir / "data_cost_hf.png")]
 
 
+def combine(results: dict, other: dict) -> dict:
+    """results with the methods of another data_cost run of the same protocol added (a
+    method in both keeps results'), e.g. an mfs variant's run and the sac run it is judged
+    against: the seeds and the protocol must match, as the saving pairs them."""
+    for key in ("protocol",):
+        if results[key] != other[key]:
+            raise ValueError(f"--with: its {key} {other[key]} differs from {results[key]}")
+    seeds = {len(m["final_score_by_seed"]) for m in (*results["methods"].values(),
+                                                      *other["methods"].values())}
+    if len(seeds) != 1:
+        raise ValueError(f"--with: the runs have different numbers of seeds {sorted(seeds)}")
+    methods = {**other["methods"], **results["methods"]}
+    order = [m for m in METHODS if m in methods]
+    return {**results, "methods": {m: methods[m] for m in order}}
+
+
 def main(argv=None) -> None:
     """python -m experiments.data_cost RESULTS.json --fractions 0.5 0.75: the savings of a
-    finished run at other fractions of SAC's final score, printed."""
+    finished run at other fractions of SAC's final score, printed; --with OTHER.json adds the
+    methods of another run of the same protocol (the sac a variant is judged against) and
+    --out writes the combined results."""
     parser = argparse.ArgumentParser(description=main.__doc__.split(":")[0])
     parser.add_argument("results", type=Path, help="a data_cost run's results.json")
-    parser.add_argument("--fractions", type=float, nargs="+", required=True)
+    parser.add_argument("--fractions", type=float, nargs="+", default=Config().fractions)
     parser.add_argument("--resamples", type=int, default=Config.resamples)
+    parser.add_argument("--with", dest="other", type=Path, help="another run's results.json")
+    parser.add_argument("--out", type=Path, help="write the (combined) results here")
     args = parser.parse_args(argv)
     bad = [f for f in args.fractions if not 0 < f <= 1]
     if bad:
         parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
-    print(tables(resummarise(json.loads(args.results.read_text()), args.fractions,
-                             args.resamples)))
+    for path in (args.results, args.other):
+        if path is not None and not path.is_file():
+            parser.error(f"{path} is invalid: allowed a data_cost run's results.json")
+    results = json.loads(args.results.read_text())
+    if args.other is not None:
+        try:
+            results = combine(results, json.loads(args.other.read_text()))
+        except ValueError as error:
+            parser.error(str(error))
+    results = resummarise(results, args.fractions, args.resamples)
+    if args.out is not None:
+        args.out.write_text(json.dumps(results, indent=2))
+    print(tables(results))
 
 
 if __name__ == "__main__":

@@ -116,6 +116,28 @@ def test_data_cost_resummarised_from_its_results_json(runs, capsys):
     assert "--fractions [1.5] is invalid: allowed numbers in (0, 1]" in capsys.readouterr().err
 
 
+def test_data_cost_combines_a_variant_with_the_sac_of_another_run(runs, tmp_path, capsys):
+    """A run split in two (sac alone, mfs and expert alone) and combined again has the
+    savings of the whole run; runs of other protocols are refused."""
+    results, run_dir, _ = runs["data_cost"]
+    saved = json.loads((run_dir / "results.json").read_text())
+    part = lambda names: {**saved, "methods": {m: saved["methods"][m] for m in names},
+                          "savings": {}}
+    (tmp_path / "sac.json").write_text(json.dumps(part(["sac"])))
+    (tmp_path / "mfs.json").write_text(json.dumps(part(["mfs", "expert"])))
+    out = tmp_path / "combined.json"
+    data_cost.main([str(tmp_path / "mfs.json"), "--with", str(tmp_path / "sac.json"),
+                    "--fractions", "1.0", "0.9", "--resamples", "50", "--out", str(out)])
+    combined = json.loads(out.read_text())
+    assert list(combined["methods"]) == ["sac", "mfs", "expert"]
+    assert combined["savings"] == results["savings"]
+    other = {**part(["sac"]), "protocol": {**saved["protocol"], "cycles": 8}}
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(SystemExit):
+        data_cost.main([str(tmp_path / "mfs.json"), "--with", str(tmp_path / "other.json")])
+    assert "differs" in capsys.readouterr().err
+
+
 def test_console_is_quiet_and_run_log_keeps_everything(tmp_path, monkeypatch):
     """Handlers as Hydra sets them up (console and run.log at INFO): after quiet_console the
     console shows warnings only, run.log also the INFO logging and what the experiment prints."""
