@@ -29,6 +29,7 @@ from mfsjax.puzzle import solve_many
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig, make_trainer, seed_keys
+from mfsjax.validation import require
 
 OPTIONS = {f"{n} actions{', drop_undo' if undo else ''}{', prune_visited' if visited else ''}":
            {"n_actions": n, "drop_undo": undo, "prune_visited": visited}
@@ -100,9 +101,9 @@ def measure(puzzles: list, sim_cfg: SimConfig, options: dict, frozen: bool, t_ma
 
 def run(cfg, run_dir: Path) -> dict:
     exp = cfg.experiment
-    if not exp.actors or any(a and not Path(a).is_file() for a in exp.actors):
-        raise ValueError(f"experiment.actors={list(exp.actors)!r} is invalid: allowed a "
-                         f"non-empty list of '' (a fresh actor) or saved actor.msgpack paths")
+    require(bool(exp.actors) and not any(a and not Path(a).is_file() for a in exp.actors),
+            "experiment", "actors", list(exp.actors), "a non-empty list of '' (a fresh actor) "
+            "or saved actor.msgpack paths")
     sim_cfg = to_dataclass(SimConfig, cfg.sim)
     rows = []
     for actor in exp.actors:

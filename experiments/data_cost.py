@@ -37,6 +37,7 @@ from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import METHODS, check_compatible, plot_scores, train
+from mfsjax.validation import require_all
 
 PAPER = {"sac_final_score": 224.3, "saving": {1.0: 0.230, 0.9: 0.221}, "threshold_90": 201.9,
          "lf_samples": 1936.0, "hf_samples": 100_000, "lf_cost_share_ratio36": 5.4e-4}
@@ -71,9 +72,7 @@ def _validate(exp) -> None:
         ("resamples", exp.resamples, exp.resamples >= 1, ">= 1"),
         ("confidence", exp.confidence, 0 < exp.confidence < 1, "in (0, 1)"),
     ]
-    for name, value, ok, allowed in checks:
-        if not ok:
-            raise ValueError(f"experiment.{name}={value!r} is invalid: allowed {allowed}")
+    require_all("experiment", checks)
 
 
 def hf_to_reach(scores, hf, threshold):

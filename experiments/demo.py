@@ -11,6 +11,7 @@ import numpy as np
 
 from experiments.conf import ExperimentConfig, to_dataclass
 from mfsjax import sim
+from mfsjax.validation import require
 
 
 @dataclass
@@ -22,8 +23,7 @@ class Config(ExperimentConfig):
 
 def run(cfg, run_dir: Path) -> dict:
     sim_cfg = to_dataclass(sim.SimConfig, cfg.sim)
-    if cfg.experiment.steps < 1:
-        raise ValueError(f"experiment.steps={cfg.experiment.steps} is invalid: allowed >= 1")
+    require(cfg.experiment.steps >= 1, "experiment", "steps", cfg.experiment.steps, ">= 1")
 
     @jax.jit
     def rollout(key):

@@ -38,6 +38,7 @@ from tqdm import tqdm
 from experiments.conf import ExperimentConfig, to_dataclass
 from mfsjax import sim
 from mfsjax.puzzle import SearchConfig, solve
+from mfsjax.validation import require_all
 
 PAPER = {  # Table 1: t_multi -> rate and mean steps for n = 2..6 (t_max = 10^4)
     1: ((0.98, 0.95, 0.91, 0.86, 0.78), (25.0, 51.1, 126.5, 295.8, 489.3)),
@@ -80,9 +81,7 @@ def _validate(exp) -> None:
         ("workers", exp.workers, exp.workers >= 1, ">= 1"),
         ("timing_scenes", exp.timing_scenes, exp.timing_scenes >= 0, ">= 0"),
     ]
-    for name, value, ok, allowed in checks:
-        if not ok:
-            raise ValueError(f"experiment.{name}={value!r} is invalid: allowed {allowed}")
+    require_all("experiment", checks)
 
 
 def make_scenes(sim_cfg: sim.SimConfig, scene: str, count: int, seed: int, n: int):

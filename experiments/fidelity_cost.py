@@ -31,6 +31,7 @@ from experiments.conf import ExperimentConfig, to_dataclass, train_config
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import check_compatible, make_trainer, plot_scores, train
+from mfsjax.validation import require_all
 
 PAPER = {"seconds_128": 6.11, "over_no_rays": {0: 1.0, 8: 36 / 7, 128: 36.0}}
 
@@ -58,9 +59,7 @@ def _validate(exp) -> None:
         ("numpy_episodes", exp.numpy_episodes, exp.numpy_episodes >= 0, ">= 0 (0: no NumPy)"),
         ("repeats", exp.repeats, exp.repeats >= 1, ">= 1"),
     ]
-    for name, value, ok, allowed in checks:
-        if not ok:
-            raise ValueError(f"experiment.{name}={value!r} is invalid: allowed {allowed}")
+    require_all("experiment", checks)
 
 
 def measure_cost(exp) -> list[dict]:

@@ -54,6 +54,7 @@ from mfsjax.puzzle import (T_H, History, PlanBuffer, PuzzleFlags, SearchConfig, 
 from mfsjax.puzzle.mixer import advance
 from mfsjax.sac import SAC, Transition, buffer_add
 from mfsjax.train import Chunk, ExploreParams, TrainCarry
+from mfsjax.validation import ConfigError, checker, is_int
 
 Array = Any
 PAPER_COST_RATIO = 36.0  # C_H : C_L measured by the paper (128 rays vs none)
@@ -66,9 +67,7 @@ FAILED_SEARCH = ("stand", "retry")
 LF_NEIGHBOURS = ("absent", "frozen")
 
 
-def _require(ok: bool, field: str, value, allowed: str) -> None:
-    if not ok:
-        raise ValueError(f"MFSConfig.{field}={value!r} is invalid: allowed {allowed}")
+_check = checker("MFSConfig")
 
 
 @dataclass(frozen=True)
@@ -129,21 +128,21 @@ class MFSConfig:
         for name, low in (("chunk_steps", 0), ("t_h", 0), ("run_ahead", 0), ("workers", -1),
                           ("parallel_min", 1), ("expert_horizon", 1)):
             value = getattr(self, name)
-            _require(is_int(value) and value >= low, name, value, f"an int >= {low}")
+            _check(is_int(value) and value >= low, name, value, f"an int >= {low}")
         for name, allowed in (("search_window", SEARCH_WINDOWS),
                               ("failed_search", FAILED_SEARCH), ("lf_neighbours", LF_NEIGHBOURS)):
             value = getattr(self, name)
-            _require(value in allowed, name, value, f"one of {allowed}")
-        _require(isinstance(self.search_decay, (int, float)) and not isinstance(
+            _check(value in allowed, name, value, f"one of {allowed}")
+        _check(isinstance(self.search_decay, (int, float)) and not isinstance(
             self.search_decay, bool) and 0 <= self.search_decay < math.inf, "search_decay",
             self.search_decay, "a finite number >= 0")
         for name in ("keep_crash_transitions", "search_once_per_window", "overlap_search",
                      "open_loop_plans"):
-            _require(isinstance(getattr(self, name), bool), name, getattr(self, name),
+            _check(isinstance(getattr(self, name), bool), name, getattr(self, name),
                      "True or False")
-        _require(isinstance(self.expert_path, str), "expert_path", self.expert_path,
+        _check(isinstance(self.expert_path, str), "expert_path", self.expert_path,
                  "a file path (str)")
-        _require(is_int(self.search_horizon) and self.search_horizon >= 1, "search_horizon",
+        _check(is_int(self.search_horizon) and self.search_horizon >= 1, "search_horizon",
                  self.search_horizon, "an int >= 1")
         try:
             self.search()

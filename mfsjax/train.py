@@ -34,6 +34,7 @@ from mfsjax import sim
 from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.sac import (SAC, AgentState, ReplayBuffer, SACConfig, Transition, UpdateMetrics,
                         buffer_add, buffer_init, make_sac)
+from mfsjax.validation import checker, is_int
 
 Array = Any
 METHODS = ("sac", "mfs", "expert")
@@ -43,9 +44,7 @@ COUNTS = ("hf_samples", "lf_samples", "lf_samples_as_authors", "puzzles_found",
           "lf_cost_share_ratio36")  # per epoch in results.json (cumulative, mean over seeds)
 
 
-def _require(ok: bool, field: str, value, allowed: str) -> None:
-    if not ok:
-        raise ValueError(f"TrainConfig.{field}={value!r} is invalid: allowed {allowed}")
+_check = checker("TrainConfig")
 
 
 @dataclass(frozen=True)
@@ -66,18 +65,18 @@ class TrainConfig:
     keep_checkpoints: int = 1  # the latest is all resume needs; the buffer is ~105 MB a seed
 
     def __post_init__(self) -> None:
-        _require(self.method in METHODS, "method", self.method, f"one of {METHODS}")
+        _check(self.method in METHODS, "method", self.method, f"one of {METHODS}")
         positive = ("seeds", "cycles", "steps_per_cycle", "eval_every", "eval_episodes",
                     "num_envs", "keep_checkpoints")
         for name in positive + ("seed", "updates_per_cycle", "checkpoint_every"):
             value = getattr(self, name)
-            _require(isinstance(value, int) and not isinstance(value, bool), name, value,
+            _check(isinstance(value, int) and not isinstance(value, bool), name, value,
                      "an int")
         for name in positive:
-            _require(getattr(self, name) >= 1, name, getattr(self, name), "an int >= 1")
+            _check(getattr(self, name) >= 1, name, getattr(self, name), "an int >= 1")
         for name in ("seed", "updates_per_cycle", "checkpoint_every"):
-            _require(getattr(self, name) >= 0, name, getattr(self, name), "an int >= 0")
-        _require(self.cycles % self.eval_every == 0, "cycles", self.cycles,
+            _check(getattr(self, name) >= 0, name, getattr(self, name), "an int >= 0")
+        _check(self.cycles % self.eval_every == 0, "cycles", self.cycles,
                  f"a multiple of eval_every ({self.eval_every})")
 
     @property

@@ -20,11 +20,10 @@ import numpy as np
 from mfsjax.puzzle.actions import ACTION_SETS, ACTIONS, INVERSE, combined_order
 from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand_many
 from mfsjax.sim.config import SimConfig
+from mfsjax.validation import checker
 
 
-def _require(ok: bool, field: str, value, allowed: str) -> None:
-    if not ok:
-        raise ValueError(f"SearchConfig.{field}={value!r} is invalid: allowed {allowed}")
+_check = checker("SearchConfig")
 
 
 @dataclass(frozen=True)
@@ -55,15 +54,15 @@ class SearchConfig:
     def __post_init__(self) -> None:
         for name in ("t_multi", "t_max"):
             value = getattr(self, name)
-            _require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+            _check(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
                      name, value, "an int >= 1")
-        _require(self.n_actions in ACTION_SETS, "n_actions", self.n_actions,
+        _check(self.n_actions in ACTION_SETS, "n_actions", self.n_actions,
                  f"one of {ACTION_SETS}")
-        _require(self.horizon is None or (isinstance(self.horizon, int) and self.horizon >= 1),
+        _check(self.horizon is None or (isinstance(self.horizon, int) and self.horizon >= 1),
                  "horizon", self.horizon, "None or an int >= 1")
-        _require(len(self.visited_grid) == 2 and all(g > 0 for g in self.visited_grid),
+        _check(len(self.visited_grid) == 2 and all(g > 0 for g in self.visited_grid),
                  "visited_grid", self.visited_grid, "two cell sizes > 0 (metres, radians)")
-        _require(isinstance(self.margin, (int, float)) and 0 <= self.margin < 0.1, "margin",
+        _check(isinstance(self.margin, (int, float)) and 0 <= self.margin < 0.1, "margin",
                  self.margin, "a number in [0, 0.1) metres")
 
 

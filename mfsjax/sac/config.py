@@ -3,21 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 
-
-def _require(ok: bool, field: str, value, allowed: str) -> None:
-    if not ok:
-        raise ValueError(f"SACConfig.{field}={value!r} is invalid: allowed {allowed}")
+from mfsjax.validation import checker, is_int, is_real
 
 
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+_check = checker("SACConfig")
 
 
 @dataclass(frozen=True)
@@ -47,27 +38,27 @@ class SACConfig:
 
     def __post_init__(self) -> None:
         hidden = self.hidden
-        _require(isinstance(hidden, (tuple, list)) and len(hidden) >= 1
-                 and all(_is_int(w) and w >= 1 for w in hidden), "hidden", hidden,
+        _check(isinstance(hidden, (tuple, list)) and len(hidden) >= 1
+                 and all(is_int(w) and w >= 1 for w in hidden), "hidden", hidden,
                  "a non-empty list of positive ints, e.g. [128, 128]")
         object.__setattr__(self, "hidden", tuple(hidden))  # a list from Hydra stays hashable
-        _require(isinstance(self.layer_norm, bool), "layer_norm", self.layer_norm, "True or False")
+        _check(isinstance(self.layer_norm, bool), "layer_norm", self.layer_norm, "True or False")
         for name in ("batch_size", "buffer_size"):
             value = getattr(self, name)
-            _require(_is_int(value) and value >= 1, name, value, "an int >= 1")
-        _require(_is_int(self.warmup_steps) and self.warmup_steps >= 0, "warmup_steps",
+            _check(is_int(value) and value >= 1, name, value, "an int >= 1")
+        _check(is_int(self.warmup_steps) and self.warmup_steps >= 0, "warmup_steps",
                  self.warmup_steps, "an int >= 0")
-        _require(_is_real(self.gamma) and 0 <= self.gamma < 1, "gamma", self.gamma, "in [0, 1)")
-        _require(_is_real(self.tau) and 0 < self.tau <= 1, "tau", self.tau, "in (0, 1]")
-        _require(_is_real(self.init_temperature) and self.init_temperature > 0,
+        _check(is_real(self.gamma) and 0 <= self.gamma < 1, "gamma", self.gamma, "in [0, 1)")
+        _check(is_real(self.tau) and 0 < self.tau <= 1, "tau", self.tau, "in (0, 1]")
+        _check(is_real(self.init_temperature) and self.init_temperature > 0,
                  "init_temperature", self.init_temperature, "a finite number > 0")
-        _require(_is_real(self.target_entropy), "target_entropy", self.target_entropy,
+        _check(is_real(self.target_entropy), "target_entropy", self.target_entropy,
                  "a finite number")
         for name in ("actor_lr", "critic_lr", "temperature_lr"):
             value = getattr(self, name)
-            _require(_is_real(value) and value > 0, name, value, "a finite number > 0")
-        _require(_is_real(self.log_std_min), "log_std_min", self.log_std_min, "a finite number")
-        _require(_is_real(self.log_std_max) and self.log_std_max > self.log_std_min,
+            _check(is_real(value) and value > 0, name, value, "a finite number > 0")
+        _check(is_real(self.log_std_min), "log_std_min", self.log_std_min, "a finite number")
+        _check(is_real(self.log_std_max) and self.log_std_max > self.log_std_min,
                  "log_std_max", self.log_std_max, f"a finite number > log_std_min "
                  f"({self.log_std_min})")
 

@@ -6,12 +6,12 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+from mfsjax.validation import checker, is_real
+
 OBSERVATIONS = ("proximity", "range")
 
 
-def _require(ok: bool, field: str, value, allowed: str) -> None:
-    if not ok:
-        raise ValueError(f"SimConfig.{field}={value!r} is invalid: allowed {allowed}")
+_check = checker("SimConfig")
 
 
 @dataclass(frozen=True)
@@ -47,29 +47,29 @@ class SimConfig:
         ints = ("n_vehicles", "n_laser", "obs_laser_dim", "substeps", "max_steps")
         for name in ints:
             value = getattr(self, name)
-            _require(isinstance(value, int) and not isinstance(value, bool), name, value, "an int")
-        _require(self.n_vehicles >= 1, "n_vehicles", self.n_vehicles, ">= 1")
-        _require(self.n_laser >= 0, "n_laser", self.n_laser, ">= 0 (0, 8, 32, 128 in the paper)")
-        _require(self.obs_laser_dim >= 1, "obs_laser_dim", self.obs_laser_dim, ">= 1")
-        _require(self.substeps >= 1, "substeps", self.substeps, ">= 1")
-        _require(self.max_steps >= 1, "max_steps", self.max_steps, ">= 1")
-        _require(isinstance(self.walls, bool), "walls", self.walls, "True or False")
-        _require(self.observation in OBSERVATIONS, "observation", self.observation,
+            _check(isinstance(value, int) and not isinstance(value, bool), name, value, "an int")
+        _check(self.n_vehicles >= 1, "n_vehicles", self.n_vehicles, ">= 1")
+        _check(self.n_laser >= 0, "n_laser", self.n_laser, ">= 0 (0, 8, 32, 128 in the paper)")
+        _check(self.obs_laser_dim >= 1, "obs_laser_dim", self.obs_laser_dim, ">= 1")
+        _check(self.substeps >= 1, "substeps", self.substeps, ">= 1")
+        _check(self.max_steps >= 1, "max_steps", self.max_steps, ">= 1")
+        _check(isinstance(self.walls, bool), "walls", self.walls, "True or False")
+        _check(self.observation in OBSERVATIONS, "observation", self.observation,
                  f"one of {OBSERVATIONS}")
         positive = ("laser_range", "vehicle_radius", "reach_radius", "dt", "v_max", "wheelbase",
                     "arena_half_size")
         for name in positive:
             value = getattr(self, name)
-            _require(_is_real(value) and value > 0, name, value, "a finite number > 0")
-        _require(_is_real(self.max_steer) and 0 < self.max_steer < math.pi / 2, "max_steer",
+            _check(is_real(value) and value > 0, name, value, "a finite number > 0")
+        _check(is_real(self.max_steer) and 0 < self.max_steer < math.pi / 2, "max_steer",
                  self.max_steer, "radians in (0, pi/2)")
         for name in ("r_reach", "r_crash", "progress_coef", "min_target_distance"):
             value = getattr(self, name)
-            _require(_is_real(value), name, value, "a finite number")
-        _require(self.min_target_distance >= 0, "min_target_distance", self.min_target_distance,
+            _check(is_real(value), name, value, "a finite number")
+        _check(self.min_target_distance >= 0, "min_target_distance", self.min_target_distance,
                  ">= 0")
         free = 2 * (self.arena_half_size - self.vehicle_radius)
-        _require(free > 0, "arena_half_size", self.arena_half_size,
+        _check(free > 0, "arena_half_size", self.arena_half_size,
                  f"> vehicle_radius ({self.vehicle_radius}) so that a vehicle fits")
 
     @property
@@ -87,7 +87,3 @@ class SimConfig:
     def lf(self) -> "SimConfig":
         """The low-fidelity level the search uses: no laser, one sub-step."""
         return self.replace(n_laser=0, substeps=1)
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
