@@ -12,7 +12,8 @@ settings of methods mfs and expert, `mfsjax.mfs.MFSConfig`), whose presets are `
 the search sees the dep vehicles only, six actions) and `mfs=authors` (what the authors' code
 does beyond it: the fading search gate, windows from the last search's start, a failed
 search retried one step back, the other vehicles frozen in the search, plans run open loop,
-three actions and drop_undo); fields override either (`mfs=authors mfs.search_decay=0`).
+three actions and drop_undo); fields override either (`mfs=authors mfs.search_decay=0`), the
+search's under `mfs.search` (`mfs.search.t_max=400`).
 `-m` sweeps run in parallel
 processes through the joblib launcher (`hydra/launcher=basic` runs them one after another).
 """
@@ -37,8 +38,8 @@ EXPERIMENTS = ("demo", "train", "dfs_table", "fidelity_cost", "data_cost", "comp
 MFS_PRESETS = {
     "paper": {"search_decay": 0.0},
     "authors": {"search_decay": 11.513, "search_window": "start", "failed_search": "retry",
-                "lf_neighbours": "frozen", "open_loop_plans": True, "n_actions": 3,
-                "drop_undo": True},
+                "lf_neighbours": "frozen", "open_loop_plans": True,
+                "search": {"n_actions": 3, "drop_undo": True}},
 }
 DEFAULT_MFS = "authors"  # the preset that saves more HF samples at SAC's final score
 TOP_LEVEL_TRAIN_FIELDS = ("method", "seed", "seeds")  # TrainConfig fields set at the top level
@@ -50,10 +51,25 @@ class ExperimentConfig:
 
 
 def _mutable(cls, exclude=()):
-    """A plain (non-frozen) dataclass with cls's fields and defaults, for OmegaConf."""
-    fields = [(f.name, f.type, field(default=f.default)) for f in dataclasses.fields(cls)
-              if f.name not in exclude]
+    """A plain (non-frozen) dataclass with cls's fields and defaults, for OmegaConf; a field
+    whose default is a config (MFSConfig.search) becomes a nested node."""
+    fields = []
+    for f in dataclasses.fields(cls):
+        if f.name in exclude:
+            continue
+        if dataclasses.is_dataclass(f.default):
+            node = _mutable(type(f.default))
+            fields.append((f.name, node, field(default_factory=node)))
+        else:
+            fields.append((f.name, f.type, field(default=f.default)))
     return dataclasses.make_dataclass(cls.__name__ + "Node", fields)
+
+
+def _node(node_cls, values: dict):
+    """node_cls(**values), nested mappings built as their fields' nodes."""
+    types = {f.name: f.type for f in dataclasses.fields(node_cls)}
+    return node_cls(**{name: _node(types[name], value) if isinstance(value, dict) else value
+                       for name, value in values.items()})
 
 
 TrainNode = _mutable(TrainConfig, exclude=TOP_LEVEL_TRAIN_FIELDS)
@@ -84,7 +100,7 @@ def register() -> ConfigStore:
     cs.store(group="sim", name="small", node=_mutable(SimConfig)(n_vehicles=2, n_laser=8))
     cs.store(group="agent", name="sac", node=_mutable(SACConfig))
     for name, fields in MFS_PRESETS.items():
-        cs.store(group="mfs", name=name, node=MFSNode(**fields))
+        cs.store(group="mfs", name=name, node=_node(MFSNode, fields))
     for name in EXPERIMENTS:
         module = importlib.import_module(f"experiments.{name}")
         cs.store(group="experiment", name=name, node=module.Config)

@@ -1,7 +1,7 @@
 """Train one method (sac, mfs or expert) with the paper's protocol: curves, checkpoints, actors.
 
 `python -m experiments.run experiment=train [method=sac|mfs|expert] [seeds=N] [train.cycles=...]
-[mfs.t_max=...]` leaves metrics.jsonl, results.json, scores.png, checkpoints/ and the final
+[mfs.search.t_max=...]` leaves metrics.jsonl, results.json, scores.png, checkpoints/ and the final
 actors (actor.msgpack: the best seed's) in the run directory; `resume=true` with the same
 `hydra.run.dir=` continues an interrupted run. `method=expert mfs.expert_path=<a previous run
 dir>/actor.msgpack` is the paper's well-trained expert policy method.

@@ -36,6 +36,7 @@ import multiprocessing
 import os
 import time
 from collections import Counter
+from collections.abc import Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,9 +60,6 @@ from mfsjax.validation import ConfigError, checker, is_int
 Array = Any
 PAPER_COST_RATIO = 36.0  # C_H : C_L measured by the paper (128 rays vs none)
 SIM_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "sim_bench.json"
-SEARCH_FIELDS = {"t_multi": "t_multi", "t_max": "t_max", "n_actions": "n_actions",
-                 "search_horizon": "horizon", "drop_undo": "drop_undo",
-                 "prune_visited": "prune_visited", "margin": "margin"}  # ours -> SearchConfig
 SEARCH_WINDOWS = ("crash", "start")
 FAILED_SEARCH = ("stand", "retry")
 LF_NEIGHBOURS = ("absent", "frozen")
@@ -74,8 +72,9 @@ _check = checker("MFSConfig")
 class MFSConfig:
     """Settings of the methods `mfs` and `expert` (method `sac` ignores them).
 
-    The search fields are SearchConfig's (same defaults: the paper's t_multi 2, t_max 100,
-    Figure 5's six actions; n_actions=3 and drop_undo=True are the authors' code).
+    search: the DFS's settings (SearchConfig's defaults: the paper's t_multi 2, t_max 100,
+    Figure 5's six actions; n_actions=3 and drop_undo=True are the authors' code); its
+    horizon, the longest plan in MDP steps, must be an int here (plans have a fixed buffer).
     search_once_per_window: after a rewind for a crash at episode step t, crashes at steps
     <= t of that episode start no search (as the authors' code). workers: processes solving
     the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU, but
@@ -110,13 +109,7 @@ class MFSConfig:
     failed_search: str = "stand"
     lf_neighbours: str = "absent"
     open_loop_plans: bool = False
-    t_multi: int = SearchConfig.t_multi
-    t_max: int = SearchConfig.t_max
-    n_actions: int = SearchConfig.n_actions
-    search_horizon: int = 100  # SearchConfig.horizon: the longest plan in MDP steps
-    drop_undo: bool = SearchConfig.drop_undo
-    prune_visited: bool = SearchConfig.prune_visited
-    margin: float = SearchConfig.margin
+    search: SearchConfig = SearchConfig()  # a mapping of its fields is converted
     overlap_search: bool = False  # decide a chunk's puzzles while the next chunk runs
     workers: int = -1
     parallel_min: int = 16
@@ -124,7 +117,6 @@ class MFSConfig:
     expert_horizon: int = 100
 
     def __post_init__(self) -> None:
-        is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)
         for name, low in (("chunk_steps", 0), ("t_h", 0), ("run_ahead", 0), ("workers", -1),
                           ("parallel_min", 1), ("expert_horizon", 1)):
             value = getattr(self, name)
@@ -142,18 +134,15 @@ class MFSConfig:
                      "True or False")
         _check(isinstance(self.expert_path, str), "expert_path", self.expert_path,
                  "a file path (str)")
-        _check(is_int(self.search_horizon) and self.search_horizon >= 1, "search_horizon",
-                 self.search_horizon, "an int >= 1")
-        try:
-            self.search()
-        except ValueError as error:
-            raise ValueError(str(error).replace("SearchConfig.horizon", "MFSConfig."
-                                                "search_horizon").replace("SearchConfig.",
-                                                                          "MFSConfig.")) from None
-
-    def search(self) -> SearchConfig:
-        return SearchConfig(**{theirs: getattr(self, ours)
-                               for ours, theirs in SEARCH_FIELDS.items()})
+        if isinstance(self.search, Mapping):  # from Hydra or a checkpoint's record
+            try:
+                object.__setattr__(self, "search", SearchConfig(**self.search))
+            except ConfigError as error:
+                raise error.within("MFSConfig.search") from None
+        _check(isinstance(self.search, SearchConfig), "search", self.search,
+               "a SearchConfig or a mapping of its fields")
+        _check(is_int(self.search.horizon), "search.horizon", self.search.horizon,
+               "an int >= 1 (a plan's buffer is that long)")
 
     def chunk_length(self, num_envs: int, max_steps: int) -> int:
         """chunk_steps, or by default a whole episode for one environment (its pause ends a
@@ -164,7 +153,7 @@ class MFSConfig:
     def plan_horizon(self, max_steps: int) -> int:
         """The longest plan kept: a plan spends t_multi LF steps per t_multi MDP steps, so it
         is at most t_max steps long, and at most the search horizon and the episode."""
-        return min(self.t_max, self.search_horizon, max_steps)
+        return min(self.search.t_max, self.search.horizon, max_steps)
 
     def replace(self, **changes) -> "MFSConfig":
         return dataclasses.replace(self, **changes)
@@ -532,7 +521,7 @@ class Solver:
 
     def __init__(self, sim_cfg: sim.SimConfig, mfs_cfg: MFSConfig):
         self.lf = sim_cfg.lf()
-        self.search = mfs_cfg.search()
+        self.search = mfs_cfg.search
         self.frozen = mfs_cfg.lf_neighbours == "frozen"
         spare = (os.cpu_count() or 1) - mfs_cfg.overlap_search  # the overlapped rollout keeps one
         self.workers = spare if mfs_cfg.workers < 0 else mfs_cfg.workers

@@ -11,7 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import serialization, struct
+from hydra import compose, initialize
 
+from experiments import train as experiments_train
+from experiments.conf import register
 from mfsjax import mfs, sim
 from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.mfs import MFSConfig, Solver, Tally, make_mfs, run_cycle
@@ -275,8 +278,10 @@ def test_expert_without_a_compatible_saved_policy_fails_naming_the_field(tmp_pat
 
 
 @pytest.mark.parametrize("make, message", [
-    (lambda: MFSConfig(t_max=0), "MFSConfig.t_max=0 is invalid: allowed an int >= 1"),
-    (lambda: MFSConfig(n_actions=4), "MFSConfig.n_actions=4 is invalid"),
+    (lambda: MFSConfig(search={"t_max": 0}),
+     "MFSConfig.search.t_max=0 is invalid: allowed an int >= 1"),
+    (lambda: MFSConfig(search={"n_actions": 4}), "MFSConfig.search.n_actions=4 is invalid"),
+    (lambda: MFSConfig(search={"horizon": None}), "MFSConfig.search.horizon=None is invalid"),
     (lambda: MFSConfig(chunk_steps=-1), "MFSConfig.chunk_steps=-1 is invalid"),
     (lambda: make_trainer(TRAIN.replace(steps_per_cycle=10, cycles=4), SIM, SAC_CFG),
      "TrainConfig.steps_per_cycle=10 is invalid for method='mfs': allowed sim.max_steps"),
@@ -303,6 +308,16 @@ def test_a_process_pool_solves_as_this_process_does():
         np.testing.assert_array_equal(a.actions, b.actions)
 
 
+def test_the_runners_config_refuses_expert_without_a_saved_policy(tmp_path):
+    """In this process, as the runner composes it (the runner itself: the slow test below)."""
+    register()
+    with initialize(version_base=None, config_path=None):
+        cfg = compose(config_name="run", overrides=["experiment=train", "method=expert"])
+    with pytest.raises(ValueError, match=r"MFSConfig.expert_path='' is invalid"):
+        experiments_train.run(cfg, tmp_path)
+
+
+@pytest.mark.slow
 def test_runner_refuses_expert_without_a_saved_policy(tmp_path):
     out = subprocess.run([sys.executable, "-m", "experiments.run", "experiment=train",
                           "method=expert", f"hydra.run.dir={tmp_path}"], cwd=ROOT,

@@ -2,6 +2,8 @@
 search, frozen neighbours in the search, the presets; checked against exact counts of the
 rollout, a replay of the plan in the NumPy simulator and the planted puzzle of test_mfs."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +14,7 @@ from experiments.conf import MFS_PRESETS, register, to_dataclass
 from mfsjax import mfs, sim
 from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.mfs import MFSConfig, Solver, Tally, make_mfs, run_cycle
-from mfsjax.puzzle import solve
+from mfsjax.puzzle import SearchConfig, solve
 from mfsjax.sac import SACConfig, buffer_init
 from mfsjax.train import TrainCarry, TrainConfig, make_trainer, seed_keys, train
 from tests.test_mfs import HF, PLANT, T_PLANT, NoAgent, naive_hf_run, to_first_target
@@ -95,7 +97,8 @@ def planted_cycle(cfg: MFSConfig):
 
 def test_retry_goes_one_step_back_and_its_mark_is_spent_once():
     # t_max 2: one child, no plan can reach the targets, so every search fails
-    cfg = MFSConfig(failed_search="retry", t_max=2, search_decay=0.0, workers=0)
+    cfg = MFSConfig(failed_search="retry", search=SearchConfig(t_max=2), search_decay=0.0,
+                    workers=0)
     carry, chunk, tally = planted_cycle(cfg)
     states, crash = naive_hf_run(PLANT, T_PLANT)
     assert crash == 8
@@ -111,7 +114,7 @@ def test_retry_goes_one_step_back_and_its_mark_is_spent_once():
 
 
 def test_stand_keeps_the_failed_search_crash_without_a_step_back():
-    cfg = MFSConfig(t_max=2, search_decay=0.0, workers=0)
+    cfg = MFSConfig(search=SearchConfig(t_max=2), search_decay=0.0, workers=0)
     _, chunk, tally = planted_cycle(cfg)
     assert tally.retries[0] == 0 and tally.hf_samples[0] == T_PLANT
     assert chunk.crashed[8, 0].all()
@@ -148,14 +151,16 @@ def test_the_solver_passes_the_other_vehicles_only_when_frozen():
     from mfsjax.puzzle import Puzzle
     pose, target = np.array([[-1.0, 0.0, 0.0]]), np.array([[1.0, 0.0]])
     puzzle = Puzzle(0, 0, 7, (0,), pose, target, np.array([[0.0, 0.2]]))
-    absent, frozen = (Solver(HF, MFSConfig(lf_neighbours=mode, workers=0, t_max=400))
+    search = SearchConfig(t_max=400)
+    absent, frozen = (Solver(HF, MFSConfig(lf_neighbours=mode, workers=0, search=search))
                       .solve([puzzle])[0] for mode in ("absent", "frozen"))
     alone = solve(pose, target, HF.replace(n_vehicles=1).lf(), 2, 400)
     assert absent.lf_steps == alone.lf_steps and frozen.lf_steps > alone.lf_steps
 
 
 GATED = MFSConfig(search_decay=1.0, search_window="start", failed_search="retry",
-                  lf_neighbours="frozen", open_loop_plans=True, n_actions=3, drop_undo=True,
+                  lf_neighbours="frozen", open_loop_plans=True,
+                  search=SearchConfig(n_actions=3, drop_undo=True),
                   workers=0)
 TRAIN3 = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
                      updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
@@ -188,8 +193,10 @@ def test_the_presets_compose_and_fields_override_them():
     assert compose_mfs(["mfs=paper"]) == MFSConfig(search_decay=0.0)
     authors = compose_mfs(["mfs=authors"])
     assert authors == MFSConfig(**MFS_PRESETS["authors"])
-    assert (authors.failed_search, authors.lf_neighbours, authors.n_actions) == (
+    assert (authors.failed_search, authors.lf_neighbours, authors.search.n_actions) == (
         "retry", "frozen", 3)
+    longer = compose_mfs(["mfs=authors", "mfs.search.t_max=400"])
+    assert longer.search == dataclasses.replace(authors.search, t_max=400)
     assert compose_mfs(["mfs=authors", "mfs.search_decay=0"]) == authors.replace(
         search_decay=0.0)
 

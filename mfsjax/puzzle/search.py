@@ -62,6 +62,7 @@ class SearchConfig:
                  "horizon", self.horizon, "None or an int >= 1")
         _check(len(self.visited_grid) == 2 and all(g > 0 for g in self.visited_grid),
                  "visited_grid", self.visited_grid, "two cell sizes > 0 (metres, radians)")
+        object.__setattr__(self, "visited_grid", tuple(self.visited_grid))  # Hydra's list too
         _check(isinstance(self.margin, (int, float)) and 0 <= self.margin < 0.1, "margin",
                  self.margin, "a number in [0, 0.1) metres")
 
