@@ -1,5 +1,5 @@
 """The fidelity_cost and data_cost experiments end to end at a tiny size through the runner,
-and the bootstrap of the HF saving on curves whose answer is known.
+and the bootstrap of the HF saving on curves whose answer is known (the runs are slow).
 
 The two runs are subprocesses of the runner sharing a fresh persistent JAX compilation cache:
 their trainers compile the same functions (data_cost's sac is fidelity_cost's 8-ray level),
@@ -57,6 +57,7 @@ def runs(tmp_path_factory):
     }
 
 
+@pytest.mark.slow  # the runs fixture: two runner subprocesses
 def test_fidelity_cost_small_run(runs):
     results, run_dir, printed = runs["fidelity_cost"]
     cost = {(c["n_laser"], c["substeps"]): c for c in results["cost"]}
@@ -78,6 +79,7 @@ def test_fidelity_cost_small_run(runs):
     assert "score at 8" in printed and "paper / 0 rays" in printed
 
 
+@pytest.mark.slow  # the runs fixture: two runner subprocesses
 def test_data_cost_small_run(runs):
     results, run_dir, printed = runs["data_cost"]
     methods = results["methods"]
@@ -101,6 +103,7 @@ def test_data_cost_small_run(runs):
     assert "saving [95% CI]" in printed
 
 
+@pytest.mark.slow  # the runs fixture: two runner subprocesses
 def test_data_cost_resummarised_from_its_results_json(runs, capsys):
     """Savings recomputed from results.json alone: the run's own at its fractions, new rows
     at others (the command line prints them)."""
@@ -116,6 +119,7 @@ def test_data_cost_resummarised_from_its_results_json(runs, capsys):
     assert "--fractions [1.5] is invalid: allowed numbers in (0, 1]" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # the runs fixture: two runner subprocesses
 def test_data_cost_combines_a_variant_with_the_sac_of_another_run(runs, tmp_path, capsys):
     """A run split in two (sac alone, mfs and expert alone) and combined again has the
     savings of the whole run; runs of other protocols are refused."""

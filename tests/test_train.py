@@ -10,7 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hydra import compose, initialize
+from hydra.errors import ConfigCompositionException
 
+from experiments import train as experiments_train
+from experiments.conf import register
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig, make_trainer, train
@@ -104,6 +108,7 @@ def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer):
         train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer._replace(store_chunk=store_nan))
 
 
+@pytest.mark.slow
 def test_sac_learns_to_drive_one_vehicle_to_its_targets():
     """Laser off, one vehicle: the mean policy reaches at least 0.8x the naive policy's targets
     per episode after 3000 updates (the full 128-slot observation, its laser block all 0)."""
@@ -122,6 +127,7 @@ def run_experiment(*overrides, env=None, timeout=300):
                           timeout=timeout)
 
 
+@pytest.mark.slow
 def test_runner_sharded_over_seeds_and_environments_equals_one_device(reference, tmp_path):
     """The Hydra runner end to end on four devices (2 seeds x 2 environments) gives the
     in-process single-device run, up to float rounding (sharded sums change their order)."""
@@ -140,12 +146,33 @@ def test_runner_sharded_over_seeds_and_environments_equals_one_device(reference,
     assert "final score" in out.stdout
 
 
-@pytest.mark.parametrize("override, message", [
+BAD_OVERRIDES = [
     ("method=ppo", "TrainConfig.method='ppo' is invalid: allowed one of ('sac', 'mfs', 'expert')"),
     ("train.num_envs=0", "TrainConfig.num_envs=0 is invalid: allowed an int >= 1"),
     ("train.cycles=many", "train.cycles"),
-])
+]
+
+
+def compose_run(*overrides):
+    register()
+    with initialize(version_base=None, config_path=None):
+        return compose(config_name="run", overrides=["experiment=train", *overrides])
+
+
+@pytest.mark.parametrize("override, message", BAD_OVERRIDES)
 def test_bad_overrides_fail_at_once_naming_field_value_and_allowed(override, message, tmp_path):
+    """The runner's configuration in this process: composing or validating it fails before
+    anything compiles (the runner prints the message and exits 2: the slow test below)."""
+    with pytest.raises((ValueError, ConfigCompositionException)) as error:
+        experiments_train.run(compose_run(override), tmp_path)
+    assert message in str(error.value)
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("override, message", BAD_OVERRIDES)
+def test_runner_exits_on_bad_overrides_naming_field_value_and_allowed(override, message,
+                                                                       tmp_path):
     out = run_experiment(override, f"hydra.run.dir={tmp_path}", timeout=120)
     assert out.returncode != 0
     assert message in out.stderr, out.stderr[-2000:]
