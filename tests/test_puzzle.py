@@ -16,6 +16,7 @@ from mfsjax import sim
 from mfsjax.puzzle import (ACTIONS, INVERSE, SearchConfig, action_index, child_state,
                            combined_actions, combined_order, crashes, expand, preference_queue,
                            prior_action, solve, solve_many)
+from mfsjax.puzzle.search import _parse, _solve_generators
 from mfsjax.sim import SimConfig
 
 LF = SimConfig().lf()
@@ -243,19 +244,65 @@ def test_solve_matches_a_plain_reference_dfs(n, t_multi, t_max):
             assert plan.depth * t_multi == len(plan.actions)
 
 
+def mixed_puzzles(seed=30):
+    """2 to 6 vehicles (1 too), half of them with fixed obstacles, and the head-on puzzle."""
+    rng = np.random.default_rng(seed)
+    puzzles = []
+    for n in (1, 2, 3, 4, 6):
+        for scene in random_scenes(n, 2 if n in (1, 6) else 5, seed=seed + n):
+            count = rng.integers(1, 4)
+            obstacles = rng.uniform(-1.5, 1.5, (count, 2)) if rng.random() < 0.5 else None
+            puzzles.append((scene.pose, scene.target, obstacles))
+    head_on = sim.to_numpy(sim.head_on_scene(lf(2)))
+    return puzzles + [(head_on.pose, head_on.target, None), (head_on.pose, head_on.target,
+                                                             np.array([[0.0, 0.6]]))]
+
+
 @pytest.mark.parametrize("options", [{}, {"t_multi": 3, "t_max": 400, "prune_visited": True},
-                                     {"n_actions": 3, "drop_undo": True, "horizon": 1}])
+                                     {"n_actions": 3, "drop_undo": True, "horizon": 1},
+                                     {"n_actions": 3, "drop_undo": True, "horizon": None,
+                                      "t_max": 300}])
 def test_solve_many_answers_each_puzzle_as_solve_alone(options):
-    """A batch mixing 2, 3 and 4 vehicles (its nodes expanded together, group by group)."""
-    scenes = [(n, scene) for n in (2, 3, 4) for scene in random_scenes(n, 5, seed=30 + n)]
-    scenes.append((2, sim.to_numpy(sim.head_on_scene(lf(2)))))
-    batch = solve_many([(s.pose, s.target) for _, s in scenes], lf(6), **options)
-    for (n, scene), plan in zip(scenes, batch):
-        alone = solve(scene.pose, scene.target, lf(n), **options)
-        assert (plan.success, plan.lf_steps, plan.nodes, plan.depth) == (
-            alone.success, alone.lf_steps, alone.nodes, alone.depth)
-        np.testing.assert_array_equal(plan.actions, alone.actions)
+    """A batch mixing 1 to 6 vehicles with and without obstacles (the vectorised frontier),
+    each puzzle alone (`solve`) and the generator search (`_solve_generators`, record=True's
+    path) give the same plans."""
+    puzzles = mixed_puzzles()
+    batch = solve_many(puzzles, lf(6), **options)
+    reference = _solve_generators([_parse(i, p) for i, p in enumerate(puzzles)], lf(6),
+                                  SearchConfig(**options))
+    for (pose, target, obstacles), plan, generated in zip(puzzles, batch, reference):
+        alone = solve(pose, target, lf(len(pose)), obstacles=obstacles, **options)
+        for other in (alone, generated):
+            assert (plan.success, plan.lf_steps, plan.nodes, plan.depth) == (
+                other.success, other.lf_steps, other.nodes, other.depth)
+            np.testing.assert_array_equal(plan.actions, other.actions)
+            assert plan.actions.shape == other.actions.shape
     assert any(plan.success for plan in batch) or options.get("horizon") == 1
+    assert not all(plan.success for plan in batch)
+
+
+@pytest.mark.parametrize("changes", [{"walls": True}, {"substeps": 3}])
+def test_frontier_matches_the_generator_search_on_other_simulators(changes):
+    puzzles = mixed_puzzles(seed=50)
+    cfg = lf(6).replace(**changes)
+    for options in ({"t_multi": 1, "t_max": 60, "drop_undo": True, "prune_visited": True},
+                    {"margin": 0.0}):
+        batch = solve_many(puzzles, cfg, **options)
+        reference = _solve_generators([_parse(i, p) for i, p in enumerate(puzzles)], cfg,
+                                      SearchConfig(**options))
+        assert [(p.success, p.lf_steps, p.nodes, p.depth) for p in batch] == [
+            (p.success, p.lf_steps, p.nodes, p.depth) for p in reference]
+        for plan, other in zip(batch, reference):
+            np.testing.assert_array_equal(plan.actions, other.actions)
+
+
+def test_record_keeps_the_plan_of_the_frontier():
+    puzzles = mixed_puzzles()[:12]
+    for plan, traced in zip(solve_many(puzzles, lf(6)), solve_many(puzzles, lf(6), record=True)):
+        assert plan.trace is None and traced.trace
+        assert (plan.success, plan.lf_steps, plan.nodes, plan.depth) == (
+            traced.success, traced.lf_steps, traced.nodes, traced.depth)
+        np.testing.assert_array_equal(plan.actions, traced.actions)
 
 
 def test_solve_many_names_the_puzzle_with_a_bad_shape():

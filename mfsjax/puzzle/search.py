@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mfsjax.puzzle.actions import ACTION_SETS, ACTIONS, INVERSE, combined_order
+from mfsjax.puzzle.frontier import solve_frontier, state_key as _key
 from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand_many
 from mfsjax.sim.config import SimConfig
 from mfsjax.validation import checker
@@ -116,11 +117,37 @@ def solve(pose, target, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
 def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
                **options) -> list[Plan]:
     """`solve` of many puzzles, (pose (n, 3), target (n, 2)[, obstacles (m, 2) or None]) each
-    with its own n (cfg's n_vehicles is ignored): the searches advance in lockstep, the nodes
-    they expand in one round simulated as one batch, so a chunk's hundreds of puzzles cost a
-    few hundred NumPy calls rather than one per node. Each search takes the same steps as
-    alone."""
+    with its own n (cfg's n_vehicles is ignored): the searches advance in lockstep as one
+    vectorised frontier (`mfsjax.puzzle.frontier`), a round of all of them a fixed number of
+    NumPy calls, so a chunk's thousands of puzzles cost tens of microseconds each. Each search
+    takes the same steps as alone. With record=True (the trace) the searches run as
+    generators instead (`_solve_generators`)."""
     search = SearchConfig(t_multi=t_multi, t_max=t_max, **options)
+    parsed = [_parse(index, puzzle) for index, puzzle in enumerate(puzzles)]
+    if search.record:
+        return _solve_generators(parsed, cfg, search)
+    return [Plan(*fields, None) for fields in solve_frontier(parsed, cfg, search)]
+
+
+def _parse(index: int, puzzle) -> tuple:
+    """(pose, target[, obstacles]) -> float64 (pose (n, 3), target (n, 2), obstacles (m, 2))."""
+    pose, target, *fixed = puzzle
+    pose = np.asarray(pose, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    if pose.ndim != 2 or pose.shape[1] != 3 or target.shape != (len(pose), 2):
+        raise ValueError(f"puzzle {index}: pose {pose.shape} and target {target.shape}: "
+                         f"allowed (n, 3) and (n, 2)")
+    obstacles = fixed[0] if fixed and fixed[0] is not None else np.zeros((0, 2))
+    obstacles = np.asarray(obstacles, dtype=np.float64)
+    if obstacles.ndim != 2 or obstacles.shape[1] < 2:
+        raise ValueError(f"puzzle {index}: obstacles {obstacles.shape}: allowed (m, 2)")
+    return pose, target, obstacles[:, :2]
+
+
+def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Plan]:
+    """The parsed puzzles' searches as `_search` generators, the nodes they expand in one
+    round simulated by one `expand_many`: record=True's path, and the reference the frontier
+    is tested against."""
     plans: list[Plan | None] = [None] * len(puzzles)
     searches, pending = {}, {}  # index -> its search; index -> its expansion request
 
@@ -131,21 +158,12 @@ def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
             plans[index] = stop.value
             pending.pop(index, None)
 
-    for index, (pose, target, *fixed) in enumerate(puzzles):
-        pose = np.asarray(pose, dtype=np.float64)
-        target = np.asarray(target, dtype=np.float64)
-        if pose.ndim != 2 or pose.shape[1] != 3 or target.shape != (len(pose), 2):
-            raise ValueError(f"puzzle {index}: pose {pose.shape} and target {target.shape}: "
-                             f"allowed (n, 3) and (n, 2)")
-        obstacles = fixed[0] if fixed and fixed[0] is not None else np.zeros((0, 2))
-        obstacles = np.asarray(obstacles, dtype=np.float64)
-        if obstacles.ndim != 2 or obstacles.shape[1] < 2:
-            raise ValueError(f"puzzle {index}: obstacles {obstacles.shape}: allowed (m, 2)")
-        searches[index] = _search(pose, target, search, obstacles[:, :2])
+    for index, (pose, target, obstacles) in enumerate(puzzles):
+        searches[index] = _search(pose, target, search, obstacles)
         advance(index, None)
     while pending:
         requests = list(pending.items())
-        expansions = expand_many([request for _, request in requests], cfg, t_multi,
+        expansions = expand_many([request for _, request in requests], cfg, search.t_multi,
                                  search.margin, search.n_actions)
         for (index, _), expansion in zip(requests, expansions):
             advance(index, expansion)
@@ -231,11 +249,6 @@ def _next_child(node: _Node) -> tuple[int, ...] | None:
         if positions != node.undo:
             return positions
     return None
-
-
-def _key(pose, active, grid) -> tuple:
-    cell = np.floor(pose[active] / (grid[0], grid[0], grid[1])).astype(np.int64)
-    return (active.tobytes(), cell.tobytes())
 
 
 def _plan_actions(path: list[_Node], t_multi: int) -> np.ndarray:

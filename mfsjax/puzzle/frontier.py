@@ -1,0 +1,311 @@
+"""`solve_many`'s engine: every puzzle's depth-first search advanced as one vectorised frontier.
+
+Each round every unfinished search takes one step, and the steps of all searches are a fixed
+number of NumPy calls, whatever the number of puzzles: the top nodes not yet expanded are
+expanded together (their active vehicles' free trajectories, one row per vehicle, and for
+each node the crash flags of its first children in the combined order, one column each);
+then every search takes its next child at its top node, pops the node when it has none left,
+or stops when the budget is spent. No search keeps Python state per node (the nodes live in
+shared arrays), so the cost per puzzle is that of the rows it adds.
+
+Only the first `budget + 2` children of a node are ever looked at (budget = t_max // t_multi
+children per search; one more may be the dropped undo child), so a node of 6 vehicles with
+46,656 combined actions costs no more than one of 2 vehicles with 36. The arithmetic is that
+of `mfsjax.puzzle.lf`, element by element, so each search takes the same steps as
+`search._search` alone.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from mfsjax.puzzle.actions import ACTIONS, INVERSE, combined_order, preference_queues
+from mfsjax.puzzle.lf import arc_table
+from mfsjax.sim import dynamics
+from mfsjax.sim.config import SimConfig
+
+FAR = 1e9  # where padded obstacles stand: never within reach of a trajectory
+RUNNING, SOLVED, FAILED = 0, 1, 2
+
+
+@functools.cache
+def _orders(n_max: int, size: int, length: int):
+    """The first `length` combined actions of k = 0..n_max vehicles: positions (n_max + 1,
+    length, n_max) (zeros past k and past the last), counts (n_max + 1,) of those that exist,
+    and rank (flat) / rank_start (n_max + 1,): rank[rank_start[k] + code] is the column of the
+    tuple with code sum(p_i size^i) among the first `length`, else -1."""
+    positions = np.zeros((n_max + 1, length, n_max), dtype=np.int64)
+    counts = np.zeros(n_max + 1, dtype=np.int64)
+    ranks = [np.full(1, -1)]
+    for k in range(1, n_max + 1):
+        order = combined_order(k, size)
+        count = min(len(order), length)
+        rows = np.array(order[:count], dtype=np.int64).reshape(count, k)
+        positions[k, :count, :k] = rows
+        counts[k] = count
+        rank = np.full(size ** k, -1, dtype=np.int64)
+        rank[rows @ size ** np.arange(k)] = np.arange(count)
+        ranks.append(rank)
+    start = np.cumsum([0] + [len(r) for r in ranks[:-1]])
+    return positions, counts, np.concatenate(ranks), start
+
+
+@functools.cache
+def _pairs(n_max: int):
+    """first, second (n_max + 1, P): the slots of each pair i < j of k vehicles; count
+    (n_max + 1,)."""
+    width = max(1, n_max * (n_max - 1) // 2)
+    first = np.zeros((n_max + 1, width), dtype=np.int64)
+    second = np.zeros_like(first)
+    count = np.zeros(n_max + 1, dtype=np.int64)
+    for k in range(n_max + 1):
+        i, j = np.triu_indices(k, 1)
+        first[k, :len(i)], second[k, :len(j)], count[k] = i, j, len(i)
+    return first, second, count
+
+
+def _segments(counts):
+    """(segment of each item, item's index within it, start of each segment) for counts."""
+    start = np.cumsum(counts) - counts
+    owner = np.repeat(np.arange(len(counts)), counts)
+    return owner, np.arange(len(owner)) - start[owner], start
+
+
+class _Table:
+    """Named arrays that share a first axis and grow by doubling."""
+
+    def __init__(self, capacity: int, **columns):
+        self.size, self.capacity = 0, capacity
+        self.columns = {name: np.zeros((capacity,) + shape, dtype)
+                        for name, (shape, dtype) in columns.items()}
+        self.__dict__.update(self.columns)
+
+    def add(self, count: int) -> np.ndarray:
+        if self.size + count > self.capacity:
+            self.capacity = max(2 * self.capacity, self.size + count)
+            for name, old in self.columns.items():
+                new = np.zeros((self.capacity,) + old.shape[1:], old.dtype)
+                new[:self.size] = old[:self.size]
+                self.columns[name] = new
+            self.__dict__.update(self.columns)
+        ids = np.arange(self.size, self.size + count)
+        self.size += count
+        return ids
+
+
+def state_key(pose, active, grid) -> tuple:
+    """A state's key for prune_visited: which vehicles are active and their cells."""
+    cell = np.floor(pose[active] / (grid[0], grid[0], grid[1])).astype(np.int64)
+    return (active.tobytes(), cell.tobytes())
+
+
+def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
+    """The searches of puzzles [(pose (n, 3), target (n, 2), obstacles (m, 2))] (float64
+    arrays) under SearchConfig `search` (its trace aside): per puzzle (success, actions
+    (steps, n, 2), lf_steps, nodes, depth) as in `search.Plan`."""
+    count = len(puzzles)
+    if count == 0:
+        return []
+    sizes = np.array([len(p[0]) for p in puzzles])
+    fixed_sizes = np.array([len(p[2]) for p in puzzles])
+    width = int(sizes.max())
+    actions, t_multi = search.n_actions, search.t_multi
+    budget = search.t_max // t_multi  # children a search can afford
+    length = budget + 2  # columns of a node's children: past them the budget is spent
+    positions, counts, rank, rank_start = _orders(width, actions, length)
+    first, second, pair_counts = _pairs(width)
+    max_depth = budget + 1 if search.horizon is None else search.horizon // t_multi
+    forward, left, turn = arc_table(cfg, t_multi)
+    steps = turn.shape[-1]
+    threshold = (2 * cfg.vehicle_radius + search.margin) ** 2
+    reach = (cfg.reach_radius - search.margin) ** 2
+    limit = cfg.arena_half_size - cfg.vehicle_radius - search.margin
+
+    owner_v, slot_v, _ = _segments(sizes)
+    target = np.zeros((count, width, 2))
+    target[owner_v, slot_v] = np.concatenate([p[1] for p in puzzles])
+    obstacles = np.full((count, int(fixed_sizes.max()), 2), FAR)
+    if obstacles.shape[1]:
+        owner_o, slot_o, _ = _segments(fixed_sizes)
+        obstacles[owner_o, slot_o] = np.concatenate([p[2] for p in puzzles])
+
+    nodes = _Table(4 * count, pose=((width, 3), np.float64), active=((width,), bool),
+                   action=((width,), np.int64), depth=((), np.int64), owner=((), np.int64),
+                   expanded=((), bool), k=((), np.int64), row=((), np.int64),
+                   cursor=((), np.int64), undo=((), np.int64), crash=((length,), bool))
+    rows = _Table(8 * count, vehicle=((), np.int64), queue=((actions,), np.int64),
+                  end=((actions, 3), np.float64), arrived=((actions,), bool))
+    roots = nodes.add(count)
+    nodes.pose[owner_v, slot_v] = np.concatenate([p[0] for p in puzzles])
+    nodes.active[roots] = np.arange(width) < sizes[:, None]
+    nodes.action[roots] = -1
+    nodes.owner[roots] = roots
+
+    stack = np.zeros((count, min(max_depth, budget) + 1), dtype=np.int64)
+    stack[:, 0] = roots
+    top = np.zeros(count, dtype=np.int64)
+    status = np.zeros(count, dtype=np.int8)
+    lf_steps = np.zeros(count, dtype=np.int64)
+    expanded = np.zeros(count, dtype=np.int64)
+    deepest = np.zeros(count, dtype=np.int64)
+    visited = None
+    if search.prune_visited:
+        visited = [{state_key(nodes.pose[b, :n], nodes.active[b, :n], search.visited_grid)}
+                   for b, n in enumerate(sizes.tolist())]
+    columns = np.arange(length)
+
+    def expand(ids):
+        """Fill the expansion of nodes `ids` (their active vehicles' rows, crash flags,
+        undo column)."""
+        k = nodes.k[ids] = nodes.active[ids].sum(1)
+        node_r, vehicle = np.nonzero(nodes.active[ids])  # node-major, vehicles ascending
+        _, slot, row_start = _segments(k)
+        start = nodes.pose[ids[node_r], vehicle]  # (V, 3)
+        puzzle = nodes.owner[ids[node_r]]
+        queue = preference_queues(start, target[puzzle, vehicle], cfg, actions)  # (V, A)
+        ahead, side, turned = forward[queue], left[queue], turn[queue]  # (V, A, S)
+        start = start[:, None, None, :]
+        c, s = np.cos(start[..., 2]), np.sin(start[..., 2])
+        x = start[..., 0] + ahead * c - side * s
+        y = start[..., 1] + ahead * s + side * c
+        aim = target[puzzle, vehicle][:, None, None, :]
+        near_aim = (aim[..., 0] - x) ** 2 + (aim[..., 1] - y) ** 2 < reach
+        arrived = near_aim.any(-1)
+        last = np.where(arrived, near_aim.argmax(-1), steps - 1)[..., None]
+        presence = np.arange(steps) <= last
+        wall = np.zeros(queue.shape, dtype=bool)
+        if cfg.walls:
+            wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
+        if obstacles.shape[1]:
+            fixed = obstacles[puzzle][:, None, None]  # (V, 1, 1, M, 2)
+            near = ((x[..., None] - fixed[..., 0]) ** 2 + (y[..., None] - fixed[..., 1]) ** 2
+                    < threshold).any(-1)
+            wall = wall | np.any(presence & near, axis=-1)
+        at_last = lambda a: np.take_along_axis(a, last, axis=-1)[..., 0]
+        end = np.stack([at_last(x), at_last(y),
+                        dynamics.wrap_angle(start[..., 0, 2] + at_last(turned))], axis=-1)
+
+        # crash flags of the first `length` children: a wall or obstacle, or a pair that meets
+        node_k = k[node_r]
+        chosen = positions[node_k[:, None], columns, slot[:, None]]  # (V, L)
+        crash = np.zeros((len(ids), width, length), dtype=bool)
+        crash[node_r, slot] = np.take_along_axis(wall, chosen, axis=1)
+        crash = crash.any(1)
+        node_p, pair, _ = _segments(pair_counts[k])
+        if len(node_p):
+            pk = k[node_p]
+            ri = row_start[node_p] + first[pk, pair]
+            rj = row_start[node_p] + second[pk, pair]
+            dx = x[ri][:, :, None] - x[rj][:, None, :]  # (P, A, A, S)
+            dy = y[ri][:, :, None] - y[rj][:, None, :]
+            both = presence[ri][:, :, None] & presence[rj][:, None, :]
+            meets = np.any((dx * dx + dy * dy < threshold) & both, axis=-1)  # (P, A, A)
+            hits = meets[np.arange(len(node_p))[:, None], chosen[ri], chosen[rj]]  # (P, L)
+            by_pair = np.zeros((len(ids), int(pair_counts[k].max()), length), dtype=bool)
+            by_pair[node_p, pair] = hits
+            crash |= by_pair.any(1)
+        crash |= columns >= counts[k][:, None]  # past the last combined action
+        nodes.crash[ids] = crash
+
+        undo = np.full(len(ids), -1)
+        if search.drop_undo:
+            inverse = np.asarray(INVERSE)[nodes.action[ids[node_r], vehicle]]
+            match = queue == inverse[:, None]
+            found = np.logical_and.reduceat(match.any(1), row_start)
+            code = np.add.reduceat(match.argmax(1) * actions ** slot, row_start)
+            code = np.where(found, code, 0)
+            undo = np.where(found & (nodes.depth[ids] > 0), rank[rank_start[k] + code], -1)
+        nodes.undo[ids] = undo
+        nodes.cursor[ids] = 0
+        nodes.expanded[ids] = True
+        new = rows.add(len(vehicle))
+        nodes.row[ids] = new[row_start]
+        rows.vehicle[new], rows.queue[new], rows.end[new], rows.arrived[new] = (
+            vehicle, queue, end, arrived)
+
+    def push(run, ids, column):
+        """Take child `column` of nodes `ids`, the tops of searches `run`."""
+        k = nodes.k[ids]
+        slots = np.arange(width) < k[:, None]
+        which, slot = np.nonzero(slots)
+        r = nodes.row[ids][which] + slot
+        p = positions[k[which], column[which], slot]
+        vehicle = rows.vehicle[r]
+        pose, active = nodes.pose[ids], nodes.active[ids]
+        action = np.full(active.shape, -1)
+        pose[which, vehicle] = rows.end[r, p]
+        active[which, vehicle] = ~rows.arrived[r, p]
+        action[which, vehicle] = rows.queue[r, p]
+        if visited is not None:
+            fresh = np.ones(len(run), dtype=bool)
+            for g, (b, n) in enumerate(zip(run.tolist(), sizes[run].tolist())):
+                state = state_key(pose[g, :n], active[g, :n], search.visited_grid)
+                fresh[g] = state not in visited[b]
+                visited[b].add(state)
+            run, ids, pose, active, action = (a[fresh] for a in (run, ids, pose, active, action))
+        new = nodes.add(len(run))
+        depth = nodes.depth[ids] + 1
+        nodes.pose[new], nodes.active[new], nodes.action[new] = pose, active, action
+        nodes.depth[new], nodes.owner[new], nodes.expanded[new] = depth, run, False
+        top[run] += 1
+        stack[run, top[run]] = new
+        deepest[run] = np.maximum(deepest[run], depth)
+        status[run[~active.any(1)]] = SOLVED
+
+    run = np.arange(count)
+    while run.size:
+        ids = stack[run, top[run]]
+        fresh = ~nodes.expanded[ids]
+        deep = fresh & (nodes.depth[ids] >= max_depth)
+        if deep.any():  # a node at the horizon has no children: back to its parent
+            top[run[deep]] -= 1
+            status[run[deep & (top[run] < 0)]] = FAILED
+            run = run[status[run] == RUNNING]
+            ids = stack[run, top[run]]
+            fresh = ~nodes.expanded[ids]
+        if fresh.any():
+            expand(ids[fresh])
+            expanded[run[fresh]] += 1
+        cursor, undo = nodes.cursor[ids], nodes.undo[ids]
+        open_ = ~nodes.crash[ids] & (columns >= cursor[:, None]) & (columns != undo[:, None])
+        has = open_.any(1)
+        column = open_.argmax(1)
+        stop = np.where(has, column + 1, counts[nodes.k[ids]])
+        tried = stop - cursor - ((undo >= cursor) & (undo < stop))
+        left_ = (search.t_max - lf_steps[run]) // t_multi
+        spent = tried > left_  # the budget ends before the child (or the node's last child)
+        lf_steps[run] += np.minimum(tried, left_) * t_multi
+        status[run[spent]] = FAILED
+        back = ~has & ~spent
+        top[run[back]] -= 1
+        status[run[back & (top[run] < 0)]] = FAILED
+        go = has & ~spent
+        if go.any():
+            nodes.cursor[ids[go]] = column[go] + 1
+            push(run[go], ids[go], column[go])
+        run = run[status[run] == RUNNING]
+
+    return _plans(sizes, status, stack, top, nodes.action, lf_steps, expanded,
+                  deepest, t_multi)
+
+
+def _plans(sizes, status, stack, top, action, lf_steps, expanded, deepest, t_multi):
+    solved = np.flatnonzero(status == SOLVED)
+    moves = None
+    if solved.size:
+        chosen = action[stack[solved, 1:top[solved].max() + 1]]  # (solved, depth, width)
+        moves = np.where((chosen >= 0)[..., None], ACTIONS[chosen], 0.0)
+        moves = np.repeat(moves, t_multi, axis=1)
+    where = np.full(len(sizes), -1)
+    where[solved] = np.arange(solved.size)
+    plans = []
+    for b, (n, depth, spent, count, deep, at) in enumerate(zip(
+            sizes.tolist(), top.tolist(), lf_steps.tolist(), expanded.tolist(),
+            deepest.tolist(), where.tolist())):
+        if at >= 0:
+            plans.append((True, moves[at, :depth * t_multi, :n], spent, count, depth))
+        else:
+            plans.append((False, np.zeros((0, n, 2)), spent, count, deep))
+    return plans
