@@ -226,3 +226,17 @@ def test_saving_is_undefined_where_sac_never_reaches_its_threshold():
     """SAC climbs to a negative final score, -10: 90% of it, -9, is above the whole curve."""
     sac = seeds(np.linspace(-100, -10, EPOCHS))
     assert np.isnan(data_cost.saving(sac, seeds(HF[:, 0]), sac, seeds(HF[:, 0]), 0.9))
+
+
+@pytest.mark.slow  # the runs fixture: two runner subprocesses
+def test_ablation_table_has_each_runs_own_savings(runs, capsys):
+    from experiments import ablation
+    results, run_dir, _ = runs["data_cost"]
+    ablation.main([str(run_dir / "results.json"), "--fractions", "1.0", "0.9",
+                   "--resamples", "50"])
+    lines = capsys.readouterr().out.splitlines()
+    rows = {line.split("|")[2].strip(): line for line in lines[2:]}
+    assert set(rows) == {"sac", "mfs", "expert"}
+    first = results["savings"]["mfs"]["score"][0]
+    shown = "-" if first["saving"] is None else f"{first['saving']:.1%}"
+    assert f"| {shown} [" in rows["mfs"]

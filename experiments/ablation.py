@@ -1,0 +1,62 @@
+"""One table over several data_cost runs: each run's non-sac methods against its sac.
+
+    python -m experiments.ablation docs/results/*.json --fractions 1 0.9 0.75 0.5 0.25
+
+A row per run and method: final score, the HF samples saved at each fraction of SAC's final
+score (simulated, and stored, with 95% bootstrap intervals), LF samples (ours and counted as
+the authors' code does), puzzles found / gated out / solved, and the evaluation's reaches
+and crashes per vehicle-episode. The savings are recomputed from each results.json
+(`experiments.data_cost.resummarise`), so the table is the runs' own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from experiments.data_cost import resummarise
+from experiments.tables import markdown_table
+
+
+def rows(path: Path, fractions, resamples: int) -> list[list[str]]:
+    results = resummarise(json.loads(path.read_text()), fractions, resamples)
+    fmt = lambda x, spec=".1%": "-" if x is None else format(x, spec)
+    saved = lambda r: f"{fmt(r['saving'])} [{fmt(r['low'])}, {fmt(r['high'])}]"
+    lines = []
+    for method, m in results["methods"].items():
+        kinds = results["savings"].get(method, {})
+        simulated, stored = kinds.get("score", []), kinds.get("score, stored samples", [])
+        lines.append([
+            path.stem, method, f"{m['final_score']:.1f} +- {m['final_score_std']:.1f}",
+            *(f"{saved(a)} / {saved(b)}" for a, b in zip(simulated, stored)),
+            *(["-"] * (len(fractions) - len(simulated))),
+            f"{fmt(m['lf_samples'], '.0f')} / {fmt(m.get('lf_samples_as_authors'), '.0f')}",
+            f"{fmt(m['puzzles_found'], '.0f')} / {fmt(m.get('puzzles_gated_out'), '.0f')} / "
+            f"{fmt(m['puzzles_solved'], '.0f')}",
+            f"{m['reaches_per_episode']:.2f} / {m['crashes_per_episode']:.2f}"])
+    return lines
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description="one table over several data_cost runs")
+    parser.add_argument("results", type=Path, nargs="+", help="data_cost results.json files")
+    parser.add_argument("--fractions", type=float, nargs="+", default=[1.0, 0.9])
+    parser.add_argument("--resamples", type=int, default=10_000)
+    args = parser.parse_args(argv)
+    for path in args.results:
+        if not path.is_file():
+            parser.error(f"{path} is invalid: allowed a data_cost run's results.json")
+    bad = [f for f in args.fractions if not 0 < f <= 1]
+    if bad:
+        parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
+    header = ["run", "method", "final score",
+              *(f"saved at {f:.0%} (simulated / stored)" for f in args.fractions),
+              "LF samples (ours / as authors)", "puzzles found / gated out / solved",
+              "eval reaches / crashes"]
+    print(markdown_table(header, [line for path in args.results
+                                  for line in rows(path, args.fractions, args.resamples)]))
+
+
+if __name__ == "__main__":
+    main()
