@@ -16,7 +16,7 @@ from mfsjax import sim
 from mfsjax.puzzle import (ACTIONS, INVERSE, SearchConfig, action_index, child_state,
                            combined_actions, combined_order, crashes, expand, preference_queue,
                            prior_action, solve, solve_many)
-from mfsjax.puzzle.search import _parse, _solve_generators
+from mfsjax.puzzle.search import FRONTIER_MIN, _parse, _solve_generators
 from mfsjax.sim import SimConfig
 
 LF = SimConfig().lf()
@@ -267,6 +267,7 @@ def test_solve_many_answers_each_puzzle_as_solve_alone(options):
     each puzzle alone (`solve`) and the generator search (`_solve_generators`, record=True's
     path) give the same plans."""
     puzzles = mixed_puzzles()
+    assert len(puzzles) >= FRONTIER_MIN  # so the batch runs as the frontier, alone does not
     batch = solve_many(puzzles, lf(6), **options)
     reference = _solve_generators([_parse(i, p) for i, p in enumerate(puzzles)], lf(6),
                                   SearchConfig(**options))

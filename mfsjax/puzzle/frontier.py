@@ -113,15 +113,19 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
     width = int(sizes.max())
     actions, t_multi = search.n_actions, search.t_multi
     budget = search.t_max // t_multi  # children a search can afford
-    length = budget + 2  # columns of a node's children: past them the budget is spent
+    length = min(budget + 2, actions ** width)  # a node's children looked at; the budget
+    # is spent before the (budget + 2)th (one more may be the dropped undo child)
     positions, counts, rank, rank_start = _orders(width, actions, length)
     first, second, pair_counts = _pairs(width)
     max_depth = budget + 1 if search.horizon is None else search.horizon // t_multi
-    forward, left, turn = arc_table(cfg, t_multi)
-    steps = turn.shape[-1]
+    arcs = np.stack(arc_table(cfg, t_multi))  # (3, 6, S): forward, left, turn
+    steps = arcs.shape[-1]
     threshold = (2 * cfg.vehicle_radius + search.margin) ** 2
     reach = (cfg.reach_radius - search.margin) ** 2
     limit = cfg.arena_half_size - cfg.vehicle_radius - search.margin
+    # no trajectory leaves the disc of this radius around its start (rotation keeps lengths;
+    # the slack covers rounding): obstacles and pairs farther apart are never checked
+    travel = float(np.hypot(arcs[0], arcs[1]).max()) + 1e-6
 
     owner_v, slot_v, _ = _segments(sizes)
     target = np.zeros((count, width, 2))
@@ -165,7 +169,7 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
         start = nodes.pose[ids[node_r], vehicle]  # (V, 3)
         puzzle = nodes.owner[ids[node_r]]
         queue = preference_queues(start, target[puzzle, vehicle], cfg, actions)  # (V, A)
-        ahead, side, turned = forward[queue], left[queue], turn[queue]  # (V, A, S)
+        ahead, side, turned = arcs[:, queue]  # (V, A, S) each
         start = start[:, None, None, :]
         c, s = np.cos(start[..., 2]), np.sin(start[..., 2])
         x = start[..., 0] + ahead * c - side * s
@@ -179,10 +183,16 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
         if cfg.walls:
             wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
         if obstacles.shape[1]:
-            fixed = obstacles[puzzle][:, None, None]  # (V, 1, 1, M, 2)
-            near = ((x[..., None] - fixed[..., 0]) ** 2 + (y[..., None] - fixed[..., 1]) ** 2
-                    < threshold).any(-1)
-            wall = wall | np.any(presence & near, axis=-1)
+            fixed = obstacles[puzzle]  # (V, M, 2)
+            gap = np.hypot(fixed[..., 0] - start[:, 0, 0, None, 0],
+                           fixed[..., 1] - start[:, 0, 0, None, 1])
+            close = np.flatnonzero((gap < travel + np.sqrt(threshold)).any(1))
+            if close.size:
+                fixed = fixed[close][:, None, None]  # (C, 1, 1, M, 2)
+                xc, yc = x[close][..., None], y[close][..., None]
+                near = ((xc - fixed[..., 0]) ** 2 + (yc - fixed[..., 1]) ** 2
+                        < threshold).any(-1)
+                wall[close] |= np.any(presence[close] & near, axis=-1)
         at_last = lambda a: np.take_along_axis(a, last, axis=-1)[..., 0]
         end = np.stack([at_last(x), at_last(y),
                         dynamics.wrap_angle(start[..., 0, 2] + at_last(turned))], axis=-1)
@@ -190,22 +200,22 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
         # crash flags of the first `length` children: a wall or obstacle, or a pair that meets
         node_k = k[node_r]
         chosen = positions[node_k[:, None], columns, slot[:, None]]  # (V, L)
-        crash = np.zeros((len(ids), width, length), dtype=bool)
-        crash[node_r, slot] = np.take_along_axis(wall, chosen, axis=1)
-        crash = crash.any(1)
+        crash = np.logical_or.reduceat(np.take_along_axis(wall, chosen, axis=1), row_start)
         node_p, pair, _ = _segments(pair_counts[k])
-        if len(node_p):
-            pk = k[node_p]
-            ri = row_start[node_p] + first[pk, pair]
-            rj = row_start[node_p] + second[pk, pair]
+        pk = k[node_p]
+        ri = row_start[node_p] + first[pk, pair]
+        rj = row_start[node_p] + second[pk, pair]
+        gap = np.hypot(*(start[ri, 0, 0, :2] - start[rj, 0, 0, :2]).T)
+        close = np.flatnonzero(gap < 2 * travel + np.sqrt(threshold))
+        if close.size:  # pairs in reach of each other, node by node
+            node_p, ri, rj = node_p[close], ri[close], rj[close]
             dx = x[ri][:, :, None] - x[rj][:, None, :]  # (P, A, A, S)
             dy = y[ri][:, :, None] - y[rj][:, None, :]
             both = presence[ri][:, :, None] & presence[rj][:, None, :]
             meets = np.any((dx * dx + dy * dy < threshold) & both, axis=-1)  # (P, A, A)
             hits = meets[np.arange(len(node_p))[:, None], chosen[ri], chosen[rj]]  # (P, L)
-            by_pair = np.zeros((len(ids), int(pair_counts[k].max()), length), dtype=bool)
-            by_pair[node_p, pair] = hits
-            crash |= by_pair.any(1)
+            starts = np.flatnonzero(np.r_[True, node_p[1:] != node_p[:-1]])
+            crash[node_p[starts]] |= np.logical_or.reduceat(hits, starts)
         crash |= columns >= counts[k][:, None]  # past the last combined action
         nodes.crash[ids] = crash
 

@@ -25,6 +25,10 @@ from mfsjax.validation import checker
 
 
 _check = checker("SearchConfig")
+# below this many puzzles the generators are faster (a frontier round is ~150 NumPy calls):
+# CPU ms per puzzle on the loaded 2-core CPU, generators vs frontier, 2.2 vs 3.4 for one
+# puzzle alone, 1.07 vs 1.13 in batches of 8, 0.81 vs 0.66 in batches of 16
+FRONTIER_MIN = 10
 
 
 @dataclass(frozen=True)
@@ -120,11 +124,11 @@ def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
     with its own n (cfg's n_vehicles is ignored): the searches advance in lockstep as one
     vectorised frontier (`mfsjax.puzzle.frontier`), a round of all of them a fixed number of
     NumPy calls, so a chunk's thousands of puzzles cost tens of microseconds each. Each search
-    takes the same steps as alone. With record=True (the trace) the searches run as
-    generators instead (`_solve_generators`)."""
+    takes the same steps as alone. With record=True (the trace), or fewer than FRONTIER_MIN
+    puzzles, the searches run as generators instead (`_solve_generators`), the same plans."""
     search = SearchConfig(t_multi=t_multi, t_max=t_max, **options)
     parsed = [_parse(index, puzzle) for index, puzzle in enumerate(puzzles)]
-    if search.record:
+    if search.record or len(parsed) < FRONTIER_MIN:
         return _solve_generators(parsed, cfg, search)
     return [Plan(*fields, None) for fields in solve_frontier(parsed, cfg, search)]
 
