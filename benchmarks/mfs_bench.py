@@ -34,8 +34,10 @@ import numpy as np
 
 from benchmarks.sim_bench import write_report
 from mfsjax import mfs
+from mfsjax.actors import load_expert
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
+from mfsjax.tally import Tally
 from mfsjax.train import TrainConfig, make_trainer, seed_keys
 
 TARGET_RATIO = 1.5
@@ -56,7 +58,7 @@ actor (`mfsjax.train.train`'s actor.msgpack) both start from instead of a fresh 
         acting = jnp.asarray(False)  # the actor's own actions
 
         def cycle(carry, c, timings, trainer=trainer, solver=solver):
-            tally = mfs.Tally.zeros(1)
+            tally = Tally.zeros(1)
             if trainer.mfs is None:
                 carry, chunk = trainer.rollout_chunk(carry, acting)
             else:
@@ -73,7 +75,7 @@ actor (`mfsjax.train.train`'s actor.msgpack) both start from instead of a fresh 
             if actor is None:
                 return carry
             one = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
-            params = jax.tree.map(lambda x: x[None], mfs.load_expert(str(actor), one))
+            params = jax.tree.map(lambda x: x[None], load_expert(str(actor), one))
             return carry.replace(agent=carry.agent.replace(actor_params=params))
 
         runners[method] = (init, cycle, solver)

@@ -22,48 +22,24 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
-from experiments.tables import markdown_table
+from experiments.tables import fmt, markdown_table
 from mfsjax import sim
+from mfsjax.sim.timing import (HF_SUBSTEPS, LF, PAPER_EPISODE_SECONDS, Fidelity,
+                               episode_costs, fidelities, initial_states, make_naive_rollout,
+                               median_seconds, numpy_episode, unbatch)
 
 N_VEHICLES = 4
 LASER_LEVELS = (0, 8, 32, 128)
 ENV_COUNTS = (1, 64, 1024, 4096)
-HF_SUBSTEPS = 10
-PAPER_EPISODE_SECONDS = {0: 6.11 / 36, 8: 6.11 / 7, 32: None, 128: 6.11}  # paper Fig. 9
 TARGET_VEHICLE_STEPS = 3_000_000  # the speed goal at E=4096, 4 vehicles, 128 rays
 TARGET_SPEEDUP = 100
 DEFAULT_OUT = Path(__file__).parent / "results" / "sim_bench.json"
-
-
-class Fidelity(NamedTuple):
-    n_laser: int
-    substeps: int
-
-    @property
-    def label(self) -> str:
-        return f"{self.n_laser} rays x{self.substeps}" + (" (LF)" if self.is_lf else "")
-
-    @property
-    def is_lf(self) -> bool:
-        return self.n_laser == 0 and self.substeps == 1
-
-
-LF = Fidelity(0, 1)
-
-
-def fidelities(lasers) -> list[Fidelity]:
-    """Every laser level at HF_SUBSTEPS, then the LF setting (no rays, one sub-step)."""
-    return [Fidelity(k, HF_SUBSTEPS) for k in lasers] + [LF]
 
 
 def bench_config(fidelity: Fidelity, n_vehicles: int = N_VEHICLES) -> sim.SimConfig:
@@ -71,80 +47,10 @@ def bench_config(fidelity: Fidelity, n_vehicles: int = N_VEHICLES) -> sim.SimCon
                          substeps=fidelity.substeps)
 
 
-def initial_states(cfg: sim.SimConfig, n_envs: int, seed: int = 0) -> sim.SimState:
-    """(n_envs, ...) random training scenes, the same at every fidelity (so one compile)."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), n_envs)
-    return _batched_reset(keys, cfg.replace(n_laser=0, substeps=1))
-
-
-_batched_reset = jax.jit(jax.vmap(sim.reset, in_axes=(0, None)), static_argnums=1)
-
-
-def make_rollout(cfg: sim.SimConfig, steps: int) -> Callable[[sim.SimState], tuple]:
-    """A jitted rollout of `steps` naive-policy steps from batched states (E, n, ...).
-
-    The observation is carried from step to step, as a policy loop carries it to its next
-    action, so it is built in full every step; returns the last observations and the summed
-    rewards. (Reducing each observation to a checksum instead lets XLA fuse the laser block's
-    gather into the reduction and recompute the rays per slot, which is much slower.)
-    """
-    def one_env(state):
-        def body(carry, _):
-            state, _, total = carry
-            state, info = sim.step(state, sim.naive_policy(state, cfg), cfg)
-            return (state, sim.observe(state, cfg), total + jnp.sum(info.reward)), None
-        start = (state, sim.observe(state, cfg), jnp.float32(0))
-        (_, obs, total), _ = jax.lax.scan(body, start, None, length=steps)
-        return obs, total
-    return jax.jit(jax.vmap(one_env))
-
-
-MIN_SAMPLE_SECONDS = 0.1  # a timing sample repeats a fast call until it lasts this long
-
-
-def median_seconds(run: Callable[[], object], repeats: int) -> float:
-    """Median wall time of one call of run() over `repeats` samples, after a warm-up call.
-
-    Calls much shorter than MIN_SAMPLE_SECONDS are repeated within each sample (as timeit's
-    autorange does), so that timer and dispatch jitter do not dominate.
-    """
-    run()  # the warm-up: under jax it compiles
-    times = [_seconds(run, 1)]
-    calls = max(1, int(MIN_SAMPLE_SECONDS / max(times[0], 1e-9)))
-    if calls > 1:
-        times = []
-    while len(times) < repeats:
-        times.append(_seconds(run, calls))
-    return statistics.median(times)
-
-
-def _seconds(run: Callable[[], object], calls: int) -> float:
-    start = time.perf_counter()
-    for _ in range(calls):
-        run()
-    return (time.perf_counter() - start) / calls
-
-
 def jax_seconds(cfg: sim.SimConfig, n_envs: int, steps: int, repeats: int) -> float:
-    rollout = make_rollout(cfg, steps)
+    rollout = make_naive_rollout(cfg, steps)
     states = initial_states(cfg, n_envs)
     return median_seconds(lambda: jax.block_until_ready(rollout(states)), repeats)
-
-
-def numpy_episode(state: sim.SimState, cfg: sim.SimConfig, steps: int) -> float:
-    """One environment for `steps` steps of the NumPy twin; its summed reward and observation."""
-    total = 0.0
-    for _ in range(steps):
-        state, info = sim.np_step(state, sim.np_naive_policy(state, cfg), cfg)
-        total += float(np.sum(info.reward)) + float(np.sum(sim.np_observe(state, cfg)))
-    return total
-
-
-def unbatch(states: sim.SimState, keep_axis: bool = False) -> list[sim.SimState]:
-    """The environments of a batched state one by one (each (1, n, ...) with keep_axis)."""
-    index = (lambda i: slice(i, i + 1)) if keep_axis else (lambda i: i)
-    return [jax.tree.map(lambda x, i=i: x[index(i)], states)
-            for i in range(states.active.shape[0])]
 
 
 def numpy_seconds(cfg: sim.SimConfig, n_envs: int, steps: int, repeats: int) -> float:
@@ -246,39 +152,6 @@ def cost_ratios(rows: list[Row]) -> list[dict]:
     return out
 
 
-def fidelity_cost(args) -> list[dict]:
-    """Seconds for `episodes` naive episodes of the paper preset at E=1, per fidelity (paper
-    Fig. 9: 6.11 s at 128 rays). Episodes start from prepared scenes: resets are not timed."""
-    paper = sim.SimConfig()
-    out = []
-    for fidelity in fidelities(args.lasers):
-        cfg = paper.replace(n_laser=fidelity.n_laser, substeps=fidelity.substeps)
-        starts = initial_states(cfg, args.episodes, seed=2)
-        episodes = unbatch(starts, keep_axis=True)
-        rollout = make_rollout(cfg, cfg.max_steps)
-        jax_s = median_seconds(
-            lambda: [jax.block_until_ready(rollout(e)) for e in episodes], args.repeats)
-        numpy_s, numpy_episodes = None, None
-        if not args.no_numpy:
-            numpy_episodes = min(args.episodes, args.numpy_episodes)
-            host = unbatch(sim.to_numpy(starts))[:numpy_episodes]
-            start = time.perf_counter()
-            for state in host:
-                numpy_episode(state, cfg, cfg.max_steps)
-            numpy_s = (time.perf_counter() - start) * args.episodes / numpy_episodes
-        out.append({"n_laser": fidelity.n_laser, "substeps": fidelity.substeps,
-                    "n_vehicles": cfg.n_vehicles, "episode_steps": cfg.max_steps,
-                    "episodes": args.episodes, "jax_seconds": jax_s, "numpy_seconds": numpy_s,
-                    "numpy_episodes_timed": numpy_episodes,
-                    "paper_seconds": None if fidelity.is_lf else PAPER_EPISODE_SECONDS.get(
-                        fidelity.n_laser)})
-    return out
-
-
-def fmt(value, spec: str = ".3g") -> str:
-    return "-" if value is None else format(value, spec)
-
-
 def write_report(path: Path, report: dict) -> None:
     """A benchmark's JSON report at path (its folder made), and a line saying where."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -373,7 +246,9 @@ def run(args) -> dict:
                            f"{args.vmas_threads} torch thread(s)"},
         "throughput": [r._asdict() for r in rows],
         "cost_ratios": cost_ratios(rows),
-        "fidelity_cost": [] if args.no_fidelity_cost else fidelity_cost(args),
+        "fidelity_cost": [] if args.no_fidelity_cost else episode_costs(
+            args.lasers, args.episodes, args.repeats,
+            None if args.no_numpy else args.numpy_episodes),
         "targets": target_check(rows),
     }
     results["meta"]["load_average_at_end"] = os.getloadavg()

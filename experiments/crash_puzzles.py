@@ -25,9 +25,11 @@ import numpy as np
 from experiments.conf import ExperimentConfig, to_dataclass
 from experiments.tables import markdown_table
 from mfsjax import mfs
+from mfsjax.actors import load_expert
 from mfsjax.puzzle import solve_many
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
+from mfsjax.tally import Tally
 from mfsjax.train import TrainConfig, make_trainer, seed_keys
 from mfsjax.validation import require
 
@@ -70,10 +72,10 @@ def capture(sim_cfg: SimConfig, actor: str, num_envs: int, cycles: int, seed: in
     carry = trainer.init(seed_keys(train_cfg))
     if actor:
         one = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
-        params = jax.tree.map(lambda x: x[None], mfs.load_expert(actor, one))
+        params = jax.tree.map(lambda x: x[None], load_expert(actor, one))
         carry = carry.replace(agent=carry.agent.replace(actor_params=params))
     solver = RecordingSolver(sim_cfg, mfs_cfg)
-    tally = mfs.Tally.zeros(1)
+    tally = Tally.zeros(1)
     try:
         for cycle in range(cycles):
             carry, _, tally = mfs.run_cycle(trainer.mfs, solver, carry, cycle,

@@ -1,7 +1,7 @@
 """Paper Figure 9 (V.B): what each fidelity level costs and what training on it loses.
 
 Cost: the paper-preset simulator under the naive policy, 100 episodes at E = 1, at n_laser 0,
-8, 32, 128 (10 sub-steps) and LF (0 rays, 1 sub-step), timed by `benchmarks.sim_bench`: our
+8, 32, 128 (10 sub-steps) and LF (0 rays, 1 sub-step), timed by `mfsjax.sim.timing`: our
 JAX simulator and its NumPy twin (a plain Python loop, the kind of simulator the paper timed).
 Ratios are over n_laser = 0, as the paper's 36x and 7x are.
 
@@ -18,7 +18,6 @@ alone. Timings suffer from other load on the machine: results.json records the l
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from dataclasses import dataclass, field
@@ -26,10 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks import sim_bench
 from experiments.conf import ExperimentConfig, to_dataclass, train_config
+from experiments.tables import fmt, markdown_table
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
+from mfsjax.sim.timing import HF_SUBSTEPS, LF, Fidelity, episode_costs
 from mfsjax.train import check_compatible, make_trainer, plot_scores, train
 from mfsjax.validation import require_all
 
@@ -63,19 +63,18 @@ def _validate(exp) -> None:
 
 
 def measure_cost(exp) -> list[dict]:
-    """sim_bench's paper-preset episode cost per fidelity, with time per transition (one
-    environment step of all vehicles) and ratios over n_laser = 0 at the same sub-steps."""
-    args = argparse.Namespace(lasers=sorted(set(exp.levels) | {0}), episodes=exp.episodes,
-                              repeats=exp.repeats, no_numpy=exp.numpy_episodes == 0,
-                              numpy_episodes=max(exp.numpy_episodes, 1))
-    costs = sim_bench.fidelity_cost(args)
-    no_rays = next(c for c in costs if (c["n_laser"], c["substeps"]) == (0, sim_bench.HF_SUBSTEPS))
+    """The paper preset's episode cost per fidelity (`episode_costs`), with time per
+    transition (one environment step of all vehicles) and ratios over n_laser = 0 at the same
+    sub-steps."""
+    costs = episode_costs(sorted(set(exp.levels) | {0}), exp.episodes, exp.repeats,
+                          exp.numpy_episodes or None)
+    no_rays = next(c for c in costs if (c["n_laser"], c["substeps"]) == (0, HF_SUBSTEPS))
     rows = []
     for c in costs:
         transitions = c["episodes"] * c["episode_steps"]
         per = lambda key: None if c[key] is None else 1e6 * c[key] / transitions
         over = lambda key: None if c[key] is None else c[key] / no_rays[key]
-        lf = (c["n_laser"], c["substeps"]) == tuple(sim_bench.LF)
+        lf = (c["n_laser"], c["substeps"]) == tuple(LF)
         rows.append({**c, "lf": lf, "jax_us_per_transition": per("jax_seconds"),
                      "numpy_us_per_transition": per("numpy_seconds"),
                      "jax_over_no_rays": over("jax_seconds"),
@@ -143,24 +142,22 @@ def run(cfg, run_dir: Path) -> dict:
 def cost_table(cost: list[dict]) -> str:
     """Seconds for the naive episodes, time per transition and ratios over no rays, beside the
     paper's."""
-    fmt = sim_bench.fmt
     header = ["fidelity", "jax s", "jax us/tr", "jax / 0 rays", "numpy s", "numpy us/tr",
               "numpy / 0 rays", "paper s", "paper / 0 rays"]
-    lines = [[sim_bench.Fidelity(c["n_laser"], c["substeps"]).label, fmt(c["jax_seconds"]),
+    lines = [[Fidelity(c["n_laser"], c["substeps"]).label, fmt(c["jax_seconds"]),
               fmt(c["jax_us_per_transition"]), fmt(c["jax_over_no_rays"], ".2f"),
               fmt(c["numpy_seconds"]), fmt(c["numpy_us_per_transition"]),
               fmt(c["numpy_over_no_rays"], ".2f"), fmt(c["paper_seconds"]),
               fmt(c["paper_over_no_rays"], ".1f")] for c in cost]
     c = cost[0]
     return (f"{c['episodes']} naive episodes of {c['episode_steps']} steps, {c['n_vehicles']} "
-            f"vehicles, E = 1\n" + sim_bench.markdown_table(header, lines))
+            f"vehicles, E = 1\n" + markdown_table(header, lines))
 
 
 def level_table(results: dict) -> str:
     p = results["protocol"]
     header = ["trained at n_laser", f"score at {p['eval_n_laser']}", "gap",
               "unshaped at HF", "score at own level", "train s"]
-    fmt = sim_bench.fmt
     lines = [[str(lv["n_laser"]), f"{lv['score_at_hf']:.1f} +- {lv['score_at_hf_std']:.1f}",
               fmt(lv["gap_to_hf_trained"], "+.1f"), f"{lv['score_unshaped_at_hf']:.1f}",
               f"{lv['score_own_level']:.1f} +- {lv['score_own_level_std']:.1f}",
@@ -168,7 +165,7 @@ def level_table(results: dict) -> str:
     return (f"SAC, {p['seeds']} seeds x {p['cycles']} cycles, E = {p['num_envs']}, "
             f"{p['n_vehicles']} vehicles; mean +- std over seeds of the final mean policy's "
             f"score on {p['eval_episodes']} evaluation episodes (naive policy at HF: "
-            f"{results['naive_at_hf']['score']:.1f})\n" + sim_bench.markdown_table(header, lines))
+            f"{results['naive_at_hf']['score']:.1f})\n" + markdown_table(header, lines))
 
 
 def plot_figure9(results: dict, path: Path) -> Path:

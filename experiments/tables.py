@@ -7,3 +7,7 @@ def markdown_table(header: list[str], lines: list[list[str]]) -> str:
     row = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths)) + " |"
     return "\n".join([row(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|",
                       *map(row, lines)])
+
+
+def fmt(value, spec: str = ".3g") -> str:
+    return "-" if value is None else format(value, spec)

@@ -1,4 +1,4 @@
-"""MFS-MARL's exploration (paper Algorithm 1, SPEC §7): HF rollouts under the mixed policy,
+"""MFS-MARL's exploration (paper Algorithm 1): HF rollouts under the mixed policy,
 puzzles detected, environments rewound to t_start, puzzles solved by the DFS on LF on the host,
 plans installed, rollouts continued; and the `expert` method, where a saved trained policy
 replaces the DFS for the dep vehicles.
@@ -18,9 +18,10 @@ the replay buffer at the rewind instead). A cycle is one episode of every enviro
 (steps_per_cycle = max_steps) and stores exactly steps_per_cycle transitions per environment
 when all have finished it. An environment done early runs ahead into its next episodes (up
 to `run_ahead` of them; the buffer holds run_ahead + 1 episodes), so at large E a cycle lasts
-about as long as the average environment needs rather than the slowest. The rollout's state (`MFSState`: episode buffers,
-history, plans) is the TrainCarry's `explore` field, so checkpoints hold it and a resumed run
-continues exactly.
+about as long as the average environment needs rather than the slowest. The rollout's state
+(`MFSState`: episode buffers, history, plans) is the TrainCarry's `explore` field, so
+checkpoints hold it and a resumed run continues exactly. `mfs_explorer` and `expert_explorer`
+are the two methods' `Explorer`s for the training loop.
 
 Counting: every HF step simulated is an HF sample (the ones a rewind discards included: they
 cost simulator time too); every LF step a search spends, successful or not, is an LF sample.
@@ -30,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import multiprocessing
 import os
@@ -45,21 +45,21 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import serialization, struct
+from flax import struct
 
 from mfsjax import sim
+from mfsjax.actors import load_expert
 from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.puzzle import (T_H, History, PlanBuffer, PuzzleFlags, SearchConfig, detect,
                            extract_puzzles, following, init_history, init_plans, mixed_action,
                            record, solve_many)
-from mfsjax.puzzle.mixer import advance
+from mfsjax.puzzle.mixer import step_plans
 from mfsjax.sac import SAC, Transition, buffer_add
-from mfsjax.train import Chunk, ExploreParams, TrainCarry
+from mfsjax.rollout import Explorer, ExploreParams, TrainCarry, Trajectory
+from mfsjax.tally import Tally
 from mfsjax.validation import ConfigError, checker, is_int
 
 Array = Any
-PAPER_COST_RATIO = 36.0  # C_H : C_L measured by the paper (128 rays vs none)
-SIM_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "sim_bench.json"
 SEARCH_WINDOWS = ("crash", "start")
 FAILED_SEARCH = ("stand", "retry")
 LF_NEIGHBOURS = ("absent", "frozen")
@@ -163,22 +163,20 @@ def check_mfs(method: str, mfs_cfg: MFSConfig, steps_per_cycle: int, max_steps: 
               buffer_size: int, num_envs: int, n_vehicles: int) -> None:
     """Settings of an mfs or expert run that are valid alone but not together."""
     if not isinstance(mfs_cfg, MFSConfig):
-        raise ValueError(f"mfs_cfg={mfs_cfg!r} is invalid: allowed an MFSConfig")
+        raise ConfigError("", "mfs_cfg", mfs_cfg, "an MFSConfig")
     rows = (mfs_cfg.t_h + 1) * num_envs * n_vehicles
     if mfs_cfg.keep_crash_transitions and buffer_size < rows:
-        raise ValueError(
-            f"SACConfig.buffer_size={buffer_size} is invalid with keep_crash_transitions: "
-            f"allowed >= the rows one rewind stores at most ((t_h + 1) * num_envs * "
-            f"n_vehicles = {rows})")
+        raise ConfigError("SACConfig", "buffer_size", buffer_size,
+                          f">= the rows one rewind stores at most ((t_h + 1) * num_envs * "
+                          f"n_vehicles = {rows})", context=" with keep_crash_transitions")
     if steps_per_cycle != max_steps:
-        raise ValueError(
-            f"TrainConfig.steps_per_cycle={steps_per_cycle} is invalid for method={method!r}: "
-            f"allowed sim.max_steps ({max_steps}), a cycle is one episode of each environment")
+        raise ConfigError("TrainConfig", "steps_per_cycle", steps_per_cycle,
+                          f"sim.max_steps ({max_steps}), a cycle is one episode of each "
+                          f"environment", context=f" for method={method!r}")
     if method == "expert" and not Path(mfs_cfg.expert_path).is_file():
-        raise ValueError(
-            f"MFSConfig.expert_path={mfs_cfg.expert_path!r} is invalid: allowed the path of an "
-            f"actor saved by a previous run (its run directory's actor.msgpack), which "
-            f"method='expert' needs")
+        raise ConfigError("MFSConfig", "expert_path", mfs_cfg.expert_path,
+                          "the path of an actor saved by a previous run (its run directory's "
+                          "actor.msgpack), which method='expert' needs")
 
 
 @struct.dataclass
@@ -205,7 +203,8 @@ class MFSState:
     history: History  # (E, T_H + 1, ...) the last T_H + 1 states of each environment
     plans: PlanBuffer  # (E, H, n, 2) each environment's plans
     episode: Array  # (E,) int32 episodes finished since the run began: the one it works on
-    floor: Array  # (E,) int32 the last rewind's t_start: earlier history slots are stale
+    history_valid_from: Array  # (E,) int32 the last rewind's t_start: earlier history slots
+    #   hold the abandoned branch
     window_end: Array  # (E,) int32 crashes at steps <= this start no search (-1: none)
     marked: Array  # (E, n) bool: a failed search's vehicles, whose next crash stands (retry)
     paused: Array  # (E,) bool waiting for the host on a puzzle
@@ -248,199 +247,286 @@ def search_gate(key, cycle, cycles: int, search_decay: float, num_envs: int):
     return draw < search_probability(search_decay, cycle, cycles)
 
 
-def make_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
-                 expert_act: Callable | None = None, traces: Counter | None = None,
-                 cycles: int = 1):
-    """The per-seed device functions of the MFS rollout, a SeedRollout.
+class RolloutSpec(NamedTuple):
+    """What the per-seed MFS rollout functions share, fixed for one configuration.
 
     policy(params, obs, env_state, key) -> action is the trained policy's exploration;
-    expert_act(expert_params, obs) -> action makes this the expert method (None: plans from
-    the search). traces counts how often each function is traced (a recompile guard).
-    cycles: the run's training cycles, which the search gate fades over.
+    expert_act(expert_params, obs) -> action makes it the expert method (None: plans from the
+    search). traces counts how often each function is traced (a recompile guard). cycles: the
+    run's training cycles, which the search gate fades over.
     """
-    cfg, T, E = env.cfg, env.cfg.max_steps, num_envs
-    n, K = cfg.n_vehicles, mfs_cfg.run_ahead + 1
-    window_by_start = mfs_cfg.search_once_per_window and mfs_cfg.search_window == "start"
-    window_open = mfs_cfg.t_h if window_by_start else -1  # window_end at an episode's start
-    retry = mfs_cfg.failed_search == "retry"
-    chunk_steps = mfs_cfg.chunk_length(E, T)
-    horizon = mfs_cfg.plan_horizon(T)  # the expert leaves the actions unused
-    traces = Counter() if traces is None else traces
-    envs = jnp.arange(E)
 
-    def init(carry: TrainCarry) -> MFSState:
-        """The state for carry's environments, in episode 0 (an environment at the time limit
-        counts as in episode -1, so that its first step resets it into episode 0)."""
-        traces["init"] += 1
-        env_state, obs = carry.env_state, carry.obs
-        zeros = lambda *shape, dtype=jnp.float32: jnp.zeros((K,) + shape, dtype)
-        episodes = Episodes(
-            obs=zeros(T + 1, *obs.shape).at[0, 0].set(obs), action=zeros(T, E, n, 2),
-            reward=zeros(T, E, n), shaping=zeros(T, E, n), crashed=zeros(T, E, n, dtype=bool),
-            arrived=zeros(T, E, n, dtype=bool), from_plan=zeros(T, E, n, dtype=bool),
-            sim=jax.tree.map(lambda x: jnp.zeros((K, T) + x.shape, x.dtype), env_state.sim))
-        none = jnp.full((E,), -1, jnp.int32)
-        no_plan_step = jnp.zeros((E, n), jnp.int32), jnp.zeros((E, n), bool)
-        puzzle = PuzzleFlags(found=jnp.zeros(E, bool), component=jnp.full((E, n), -1, jnp.int32),
-                             t_start=none, t=none, pose=jnp.zeros((E, n, 3)),
-                             target=jnp.zeros((E, n, 2)))
-        state = MFSState(
-            episodes=episodes, history=init_history(env_state.sim, mfs_cfg.t_h),
-            plans=init_plans(n, horizon, (E,)),
-            episode=jnp.where(env_state.t >= T, -1, 0).astype(jnp.int32),
-            floor=jnp.zeros(E, jnp.int32), window_end=jnp.full((E,), window_open, jnp.int32),
-            marked=jnp.zeros((E, n), bool), paused=jnp.zeros(E, bool), puzzle=puzzle,
-            plans_before=no_plan_step, hf_steps=jnp.int32(0), gated_out=jnp.int32(0),
-            finite=jnp.bool_(True))
-        return state
+    env: NavigationEnv
+    policy: Callable
+    mfs_cfg: MFSConfig
+    num_envs: int  # E
+    expert_act: Callable | None
+    traces: Counter
+    cycles: int
 
-    def mix(plans: PlanBuffer, policy_action, obs, expert_params):
-        if expert_act is None:
-            return mixed_action(plans, policy_action)
-        use = following(plans)
-        return jnp.where(use[..., None], expert_act(expert_params, obs), policy_action), use
+    @property
+    def max_steps(self) -> int:  # T: a cycle is one episode
+        return self.env.cfg.max_steps
 
-    def status(state: MFSState, env_state: EnvState, cycle, limit):
-        at_end = env_state.t >= T
-        may_start = at_end & ~state.paused & (state.episode + 1 <= limit)
-        running = ~at_end & ~state.paused & (state.episode <= limit)
-        done = (state.episode > cycle) | ((state.episode == cycle) & at_end & ~state.paused)
-        return may_start, running, done
+    @property
+    def rows(self) -> int:  # K: episodes each environment's buffer holds
+        return self.mfs_cfg.run_ahead + 1
 
-    def go_on(loop, cycle, limit):
-        """() bool: the chunk goes on: under chunk_steps steps, the cycle not complete, and
-        some environment can step."""
-        count, env_state, _, _, state = loop
-        may_start, running, done = status(state, env_state, cycle, limit)
-        return (count < chunk_steps) & ~jnp.all(done) & jnp.any(may_start | running)
+    @property
+    def window_by_start(self) -> bool:
+        return self.mfs_cfg.search_once_per_window and self.mfs_cfg.search_window == "start"
 
-    def step(loop, params, cycle, limit, expert_params):
-        """One HF step of every environment that may take one (the others stay frozen); a
-        no-op once go_on is False, so that seeds stepped together stop on their own."""
-        proceed = go_on(loop, cycle, limit)
-        count, env_state, obs, old_key, state = loop
-        key, k_reset, k_act, k_step = jax.random.split(old_key, 4)
-        may_start = status(state, env_state, cycle, limit)[0] & proceed
-        reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, E))
-        env_state = _pick(may_start, reset_state, env_state)
-        obs = _pick(may_start, reset_obs, obs)
-        episode = state.episode + may_start
-        row = episode % K
-        ep = state.episodes
-        ep = ep.replace(obs=ep.obs.at[row, jnp.where(may_start, 0, T + 1), envs].set(
-            reset_obs, mode="drop"))
-        plans = state.plans.replace(active=state.plans.active & ~may_start[:, None])
-        floor = jnp.where(may_start, 0, state.floor)
-        window_end = jnp.where(may_start, window_open, state.window_end)
-        marked = state.marked & ~may_start[:, None]
-
-        running = ~state.paused & (env_state.t < T) & (episode <= limit) & proceed
-        t = env_state.t
-        action, from_plan = mix(plans, policy(params, obs, env_state, k_act), obs,
-                                expert_params)
-        history = _pick(running, record(state.history, env_state.sim, t == 0), state.history)
-        next_obs, next_state, reward, _, _, info = jax.vmap(env.step)(
-            jax.random.split(k_step, E), env_state, action)
-        flags = detect(history, info["crashed"], info["pose"], cfg, floor)
-        crashed = info["crashed"] & running[:, None]
-        candidate = flags.found & (t > window_end) & ~jnp.any(crashed & marked, axis=-1)
-        candidate = candidate & running
-        search = candidate
-        if mfs_cfg.search_decay > 0:
-            search = candidate & search_gate(jax.random.fold_in(k_step, 1), cycle, cycles,
-                                             mfs_cfg.search_decay, E)
-        components = jnp.sum(flags.component == jnp.arange(n), axis=-1, dtype=jnp.int32)
-        if window_by_start:
-            window_end = jnp.where(search, flags.t_start + mfs_cfg.t_h + 1, window_end)
-        handback = (jnp.zeros_like(info["arrived"]),) if mfs_cfg.open_loop_plans else (
-            info["arrived"], info["crashed"])
-
-        slot = jnp.where(running, t, T)  # T and T + 1 are out of range: dropped
-        put = lambda buffer, value: buffer.at[row, slot, envs].set(value, mode="drop")
-        ep = ep.replace(
-            obs=ep.obs.at[row, jnp.where(running, t + 1, T + 1), envs].set(next_obs,
-                                                                            mode="drop"),
-            action=put(ep.action, action), reward=put(ep.reward, reward),
-            shaping=put(ep.shaping, info["shaping"]), crashed=put(ep.crashed, info["crashed"]),
-            arrived=put(ep.arrived, info["arrived"]), from_plan=put(ep.from_plan, from_plan),
-            sim=jax.tree.map(put, ep.sim, env_state.sim))
-        state = state.replace(
-            episodes=ep, history=history, episode=episode, floor=floor, window_end=window_end,
-            marked=marked & ~crashed,
-            plans=_pick(running, advance(plans, *handback), plans),
-            paused=state.paused | search, puzzle=_pick(search, flags, state.puzzle),
-            plans_before=_pick(search, (plans.step, plans.active), state.plans_before),
-            hf_steps=state.hf_steps + jnp.sum(running, dtype=jnp.int32),
-            gated_out=state.gated_out + jnp.sum(
-                jnp.where(candidate & ~search, components, 0), dtype=jnp.int32),
-            finite=state.finite & jnp.all(jnp.isfinite(action) | ~running[:, None, None]))
-        return (count + proceed, _pick(running, next_state, env_state),
-                _pick(running, next_obs, obs), jnp.where(proceed, key, old_key), state)
-
-    def report(loop, cycle, limit) -> Report:
-        count, env_state, _, _, state = loop
-        done = status(state, env_state, cycle, limit)[2]
-        return Report(paused=state.paused, complete=jnp.all(done), steps=count)
-
-    def resolve(carry: TrainCarry, decisions: Decisions) -> TrainCarry:
-        """Rewind where decided so (restore S_t_start, reset the plans); with retry, take the
-        failed searches' environments back to the crashing step's start; unpause the decided."""
-        traces["resolve"] += 1
-        state = carry.explore
-        rewind = decisions.rewind & decisions.decided & state.paused
-        puzzle = state.puzzle
-        row = state.episode % K
-        if retry:
-            carry, state = _retry(carry, decisions.decided & state.paused & ~rewind)
-        if mfs_cfg.keep_crash_transitions:
-            carry = carry.replace(buffer=_keep_dropped(carry.buffer, state, rewind, mfs_cfg.t_h))
-        start = EnvState(sim=sim.SimState(pose=puzzle.pose, target=puzzle.target,
-                                          active=jnp.ones((E, n), bool)), t=puzzle.t_start)
-        carry = carry.replace(
-            env_state=_pick(rewind, start, carry.env_state),
-            obs=_pick(rewind, state.episodes.obs[row, puzzle.t_start, envs], carry.obs))
-        length = decisions.plan_length
-        plans = PlanBuffer(action=decisions.plan_action, length=length,
-                           step=jnp.zeros_like(length), active=length > 0)
-        window = rewind & mfs_cfg.search_once_per_window & (mfs_cfg.search_window == "crash")
-        state = state.replace(
-            history=state.history.replace(t=jnp.where(rewind, puzzle.t_start - 1,
-                                                      state.history.t)),
-            plans=_pick(rewind, plans, state.plans),
-            floor=jnp.where(rewind, puzzle.t_start, state.floor),
-            window_end=jnp.where(window, puzzle.t, state.window_end),
-            paused=state.paused & ~decisions.decided)
-        return carry.replace(explore=state)
-
-    def finish(carry: TrainCarry, cycle):
-        """-> carry, the cycle's episode of every environment as a Chunk (T, E, ...) to store,
-        and (HF steps simulated since the last finish, planned transitions in the episode)."""
-        traces["finish"] += 1
-        state = carry.explore
-        ep = jax.tree.map(lambda x: x[cycle % K], state.episodes)
-        t = jnp.broadcast_to(jnp.arange(T, dtype=jnp.int32)[:, None], (T, E))
-        transitions = Transition(obs=ep.obs[:T], action=ep.action, reward=ep.reward,
-                                 next_obs=ep.obs[1:], terminated=jnp.zeros_like(ep.crashed))
-        chunk = Chunk(transitions=transitions, sim=ep.sim, t=t, crashed=ep.crashed,
-                      arrived=ep.arrived, shaping=ep.shaping, truncated=t == T - 1,
-                      finite=state.finite)
-        counts = (state.hf_steps, jnp.sum(ep.from_plan, dtype=jnp.int32), state.gated_out)
-        state = state.replace(hf_steps=jnp.int32(0), gated_out=jnp.int32(0))
-        return carry.replace(env_steps=carry.env_steps + T, explore=state), chunk, counts
-
-    return SeedRollout(init=init, go_on=go_on, step=step, report=report, resolve=resolve,
-                       finish=finish)
+    @property
+    def window_open(self) -> int:  # window_end at an episode's start
+        return self.mfs_cfg.t_h if self.window_by_start else -1
 
 
 class SeedRollout(NamedTuple):
-    """The MFS rollout of one seed. A chunk's loop carries (steps, env_state, obs, key, state)."""
+    """The MFS rollout of one seed. A chunk's loop carries (steps, env_state, obs, key, state);
+    last_episode = cycle + run_ahead is the furthest episode an environment may work on."""
 
     init: Callable  # carry -> MFSState
-    go_on: Callable  # loop, cycle, limit -> () bool
-    step: Callable  # loop, ExploreParams, cycle, limit, expert_params -> loop
-    report: Callable  # loop, cycle, limit -> Report
+    chunk_continues: Callable  # loop, cycle, last_episode -> () bool
+    step: Callable  # loop, ExploreParams, cycle, last_episode, expert_params -> loop
+    report: Callable  # loop, cycle, last_episode -> Report
     resolve: Callable  # carry, Decisions -> carry
-    finish: Callable  # carry, cycle -> carry, Chunk, counts
+    finish: Callable  # carry, cycle -> carry, Trajectory, counts
+
+
+def make_seed_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
+                      expert_act: Callable | None = None, traces: Counter | None = None,
+                      cycles: int = 1) -> SeedRollout:
+    """The per-seed device functions of the MFS rollout (the arguments: `RolloutSpec`)."""
+    spec = RolloutSpec(env, policy, mfs_cfg, num_envs, expert_act,
+                       Counter() if traces is None else traces, cycles)
+    bind = lambda fn: functools.partial(fn, spec)
+    return SeedRollout(init=bind(init_state), chunk_continues=bind(chunk_continues),
+                       step=bind(step), report=bind(report), resolve=bind(resolve),
+                       finish=bind(finish))
+
+
+def init_state(spec: RolloutSpec, carry: TrainCarry) -> MFSState:
+    """The state for carry's environments, in episode 0 (an environment at the time limit
+    counts as in episode -1, so that its first step resets it into episode 0)."""
+    spec.traces["init"] += 1
+    T, E, K, n = spec.max_steps, spec.num_envs, spec.rows, spec.env.cfg.n_vehicles
+    env_state, obs = carry.env_state, carry.obs
+    zeros = lambda *shape, dtype=jnp.float32: jnp.zeros((K,) + shape, dtype)
+    episodes = Episodes(
+        obs=zeros(T + 1, *obs.shape).at[0, 0].set(obs), action=zeros(T, E, n, 2),
+        reward=zeros(T, E, n), shaping=zeros(T, E, n), crashed=zeros(T, E, n, dtype=bool),
+        arrived=zeros(T, E, n, dtype=bool), from_plan=zeros(T, E, n, dtype=bool),
+        sim=jax.tree.map(lambda x: jnp.zeros((K, T) + x.shape, x.dtype), env_state.sim))
+    none = jnp.full((E,), -1, jnp.int32)
+    no_plan_step = jnp.zeros((E, n), jnp.int32), jnp.zeros((E, n), bool)
+    puzzle = PuzzleFlags(found=jnp.zeros(E, bool), component=jnp.full((E, n), -1, jnp.int32),
+                         t_start=none, t=none, pose=jnp.zeros((E, n, 3)),
+                         target=jnp.zeros((E, n, 2)))
+    return MFSState(
+        episodes=episodes, history=init_history(env_state.sim, spec.mfs_cfg.t_h),
+        plans=init_plans(n, spec.mfs_cfg.plan_horizon(T), (E,)),
+        episode=jnp.where(env_state.t >= T, -1, 0).astype(jnp.int32),
+        history_valid_from=jnp.zeros(E, jnp.int32),
+        window_end=jnp.full((E,), spec.window_open, jnp.int32),
+        marked=jnp.zeros((E, n), bool), paused=jnp.zeros(E, bool), puzzle=puzzle,
+        plans_before=no_plan_step, hf_steps=jnp.int32(0), gated_out=jnp.int32(0),
+        finite=jnp.bool_(True))
+
+
+def _status(spec: RolloutSpec, state: MFSState, env_state: EnvState, cycle, last_episode):
+    """(E,) bool each: may start its next episode, is running one, has finished the cycle's."""
+    at_end = env_state.t >= spec.max_steps
+    may_start = at_end & ~state.paused & (state.episode + 1 <= last_episode)
+    running = ~at_end & ~state.paused & (state.episode <= last_episode)
+    done = (state.episode > cycle) | ((state.episode == cycle) & at_end & ~state.paused)
+    return may_start, running, done
+
+
+def chunk_continues(spec: RolloutSpec, loop, cycle, last_episode):
+    """() bool: the chunk goes on: under chunk_length steps, the cycle not complete, and
+    some environment can step."""
+    count, env_state, _, _, state = loop
+    may_start, running, done = _status(spec, state, env_state, cycle, last_episode)
+    chunk_steps = spec.mfs_cfg.chunk_length(spec.num_envs, spec.max_steps)
+    return (count < chunk_steps) & ~jnp.all(done) & jnp.any(may_start | running)
+
+
+def step(spec: RolloutSpec, loop, params, cycle, last_episode, expert_params):
+    """One HF step of every environment that may take one (the others stay frozen); a
+    no-op once chunk_continues is False, so that seeds stepped together stop on their own."""
+    proceed = chunk_continues(spec, loop, cycle, last_episode)
+    count, env_state, obs, old_key, state = loop
+    key, k_reset, k_act, k_step = jax.random.split(old_key, 4)
+    may_start = _status(spec, state, env_state, cycle, last_episode)[0] & proceed
+    env_state, obs, state = _start_episodes(spec, state, env_state, obs, k_reset, may_start)
+    running = (~state.paused & (env_state.t < spec.max_steps) & (state.episode <= last_episode)
+               & proceed)
+    t = env_state.t
+    action, from_plan, history, (next_obs, next_state, reward, info) = _act(
+        spec, state, env_state, obs, params, expert_params, k_act, k_step, running)
+    found = _detect_searches(spec, state, history, info, t, running, k_step, cycle)
+    episodes = _write_episode(spec, state.episodes, state.episode % spec.rows, t, running,
+                              next_obs, action, reward, info, from_plan, env_state.sim)
+    state = _pause_and_count(spec, state, episodes, history, found, running, action, info)
+    return (count + proceed, _pick(running, next_state, env_state),
+            _pick(running, next_obs, obs), jnp.where(proceed, key, old_key), state)
+
+
+def _start_episodes(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs, key,
+                    may_start):
+    """Reset the environments `may_start` (E,) into their next episode: its first
+    observation in the episode buffer, no plans, a fresh history, window and marks."""
+    T, E = spec.max_steps, spec.num_envs
+    reset_obs, reset_state = jax.vmap(spec.env.reset)(jax.random.split(key, E))
+    env_state = _pick(may_start, reset_state, env_state)
+    obs = _pick(may_start, reset_obs, obs)
+    episode = state.episode + may_start
+    ep = state.episodes
+    ep = ep.replace(obs=ep.obs.at[episode % spec.rows, jnp.where(may_start, 0, T + 1),
+                                  jnp.arange(E)].set(reset_obs, mode="drop"))
+    state = state.replace(
+        episodes=ep, episode=episode,
+        plans=state.plans.replace(active=state.plans.active & ~may_start[:, None]),
+        history_valid_from=jnp.where(may_start, 0, state.history_valid_from),
+        window_end=jnp.where(may_start, spec.window_open, state.window_end),
+        marked=state.marked & ~may_start[:, None])
+    return env_state, obs, state
+
+
+def _act(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs, params, expert_params,
+         k_act, k_step, running):
+    """The mixed action (plans, or the expert, over the policy) and the HF step it takes ->
+    action, from_plan, the history with this step's state, env.step's outputs."""
+    if spec.expert_act is None:
+        action, from_plan = mixed_action(state.plans, spec.policy(params, obs, env_state, k_act))
+    else:
+        policy_action = spec.policy(params, obs, env_state, k_act)
+        from_plan = following(state.plans)
+        action = jnp.where(from_plan[..., None], spec.expert_act(expert_params, obs),
+                           policy_action)
+    history = _pick(running, record(state.history, env_state.sim, env_state.t == 0),
+                    state.history)
+    next_obs, next_state, reward, _, _, info = jax.vmap(spec.env.step)(
+        jax.random.split(k_step, spec.num_envs), env_state, action)
+    return action, from_plan, history, (next_obs, next_state, reward, info)
+
+
+class _Found(NamedTuple):
+    flags: PuzzleFlags  # (E, ...) the step's crash components
+    crashed: Array  # (E, n) bool: crashes of the running environments
+    candidate: Array  # (E,) bool: a crash the window and the marks let start a search
+    search: Array  # (E,) bool: the candidates the search gate lets through: they pause
+
+
+def _detect_searches(spec: RolloutSpec, state: MFSState, history: History, info, t, running,
+                     k_step, cycle) -> _Found:
+    """The step's puzzles, and which of them start a search."""
+    cfg = spec.mfs_cfg
+    flags = detect(history, info["crashed"], info["pose"], spec.env.cfg,
+                   state.history_valid_from)
+    crashed = info["crashed"] & running[:, None]
+    candidate = flags.found & (t > state.window_end) & ~jnp.any(crashed & state.marked, axis=-1)
+    candidate = candidate & running
+    search = candidate
+    if cfg.search_decay > 0:
+        search = candidate & search_gate(jax.random.fold_in(k_step, 1), cycle, spec.cycles,
+                                         cfg.search_decay, spec.num_envs)
+    return _Found(flags, crashed, candidate, search)
+
+
+def _write_episode(spec: RolloutSpec, ep: Episodes, row, t, running, next_obs, action, reward,
+                   info, from_plan, sim_state) -> Episodes:
+    """The running environments' step t written into episode row `row` (E,) of the buffer."""
+    T, envs = spec.max_steps, jnp.arange(spec.num_envs)
+    slot = jnp.where(running, t, T)  # T and T + 1 are out of range: dropped
+    put = lambda buffer, value: buffer.at[row, slot, envs].set(value, mode="drop")
+    return ep.replace(
+        obs=ep.obs.at[row, jnp.where(running, t + 1, T + 1), envs].set(next_obs, mode="drop"),
+        action=put(ep.action, action), reward=put(ep.reward, reward),
+        shaping=put(ep.shaping, info["shaping"]), crashed=put(ep.crashed, info["crashed"]),
+        arrived=put(ep.arrived, info["arrived"]), from_plan=put(ep.from_plan, from_plan),
+        sim=jax.tree.map(put, ep.sim, sim_state))
+
+
+def _pause_and_count(spec: RolloutSpec, state: MFSState, episodes: Episodes, history: History,
+                     found: _Found, running, action, info) -> MFSState:
+    """The state after the step: plans moved on, the searching environments paused on their
+    puzzle, the window and marks updated, the counts and the finiteness check."""
+    cfg, n = spec.mfs_cfg, spec.env.cfg.n_vehicles
+    flags, search, plans = found.flags, found.search, state.plans
+    components = jnp.sum(flags.component == jnp.arange(n), axis=-1, dtype=jnp.int32)
+    window_end = state.window_end
+    if spec.window_by_start:
+        window_end = jnp.where(search, flags.t_start + cfg.t_h + 1, window_end)
+    handback = (jnp.zeros_like(info["arrived"]),) if cfg.open_loop_plans else (
+        info["arrived"], info["crashed"])
+    return state.replace(
+        episodes=episodes, history=history, window_end=window_end,
+        marked=state.marked & ~found.crashed,
+        plans=_pick(running, step_plans(plans, *handback), plans),
+        paused=state.paused | search, puzzle=_pick(search, flags, state.puzzle),
+        plans_before=_pick(search, (plans.step, plans.active), state.plans_before),
+        hf_steps=state.hf_steps + jnp.sum(running, dtype=jnp.int32),
+        gated_out=state.gated_out + jnp.sum(
+            jnp.where(found.candidate & ~search, components, 0), dtype=jnp.int32),
+        finite=state.finite & jnp.all(jnp.isfinite(action) | ~running[:, None, None]))
+
+
+def report(spec: RolloutSpec, loop, cycle, last_episode) -> Report:
+    count, env_state, _, _, state = loop
+    done = _status(spec, state, env_state, cycle, last_episode)[2]
+    return Report(paused=state.paused, complete=jnp.all(done), steps=count)
+
+
+def resolve(spec: RolloutSpec, carry: TrainCarry, decisions: Decisions) -> TrainCarry:
+    """Rewind where decided so (restore S_t_start, reset the plans); with retry, take the
+    failed searches' environments back to the crashing step's start; unpause the decided."""
+    spec.traces["resolve"] += 1
+    cfg, E, n = spec.mfs_cfg, spec.num_envs, spec.env.cfg.n_vehicles
+    state = carry.explore
+    rewind = decisions.rewind & decisions.decided & state.paused
+    puzzle = state.puzzle
+    row = state.episode % spec.rows
+    if cfg.failed_search == "retry":
+        carry, state = _retry(carry, decisions.decided & state.paused & ~rewind)
+    if cfg.keep_crash_transitions:
+        carry = carry.replace(buffer=_keep_dropped(carry.buffer, state, rewind, cfg.t_h))
+    start = EnvState(sim=sim.SimState(pose=puzzle.pose, target=puzzle.target,
+                                      active=jnp.ones((E, n), bool)), t=puzzle.t_start)
+    carry = carry.replace(
+        env_state=_pick(rewind, start, carry.env_state),
+        obs=_pick(rewind, state.episodes.obs[row, puzzle.t_start, jnp.arange(E)], carry.obs))
+    length = decisions.plan_length
+    plans = PlanBuffer(action=decisions.plan_action, length=length,
+                       step=jnp.zeros_like(length), active=length > 0)
+    window = rewind & cfg.search_once_per_window & (cfg.search_window == "crash")
+    state = state.replace(
+        history=state.history.replace(t=jnp.where(rewind, puzzle.t_start - 1,
+                                                  state.history.t)),
+        plans=_pick(rewind, plans, state.plans),
+        history_valid_from=jnp.where(rewind, puzzle.t_start, state.history_valid_from),
+        window_end=jnp.where(window, puzzle.t, state.window_end),
+        paused=state.paused & ~decisions.decided)
+    return carry.replace(explore=state)
+
+
+def finish(spec: RolloutSpec, carry: TrainCarry, cycle):
+    """-> carry, the cycle's episode of every environment as a Trajectory (T, E, ...) to
+    store, and (HF steps simulated since the last finish, planned transitions in the
+    episode, crash components the gate let stand)."""
+    spec.traces["finish"] += 1
+    T, E = spec.max_steps, spec.num_envs
+    state = carry.explore
+    ep = jax.tree.map(lambda x: x[cycle % spec.rows], state.episodes)
+    t = jnp.broadcast_to(jnp.arange(T, dtype=jnp.int32)[:, None], (T, E))
+    transitions = Transition(obs=ep.obs[:T], action=ep.action, reward=ep.reward,
+                             next_obs=ep.obs[1:], terminated=jnp.zeros_like(ep.crashed))
+    trajectory = Trajectory(transitions=transitions, sim=ep.sim, t=t, crashed=ep.crashed,
+                            arrived=ep.arrived, shaping=ep.shaping, truncated=t == T - 1,
+                            finite=state.finite)
+    counts = (state.hf_steps, jnp.sum(ep.from_plan, dtype=jnp.int32), state.gated_out)
+    state = state.replace(hf_steps=jnp.int32(0), gated_out=jnp.int32(0))
+    return carry.replace(env_steps=carry.env_steps + T, explore=state), trajectory, counts
 
 
 def _retry(carry: TrainCarry, retry) -> tuple[TrainCarry, MFSState]:
@@ -481,33 +567,6 @@ def _keep_dropped(buffer, state: MFSState, rewind, t_h: int):
     n = rows.reward.shape[-1]
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), rows)
     return buffer_add(buffer, flat, valid=jnp.repeat(valid.reshape(-1), n))
-
-
-class Tally(NamedTuple):
-    """Cumulative counts per seed (host side; the HF count comes from the device)."""
-
-    hf_samples: np.ndarray  # (S,) HF steps simulated
-    lf_samples: np.ndarray  # (S,) LF steps the searches spent
-    lf_samples_as_authors: np.ndarray  # (S,) those of each cycle's last search only
-    puzzles_found: np.ndarray  # (S,) puzzles that started a search (or the expert)
-    puzzles_gated_out: np.ndarray  # (S,) puzzles whose crash the search gate let stand
-    puzzles_solved: np.ndarray  # (S,) searches that found a plan
-    rewinds: np.ndarray  # (S,) environment rewinds
-    retries: np.ndarray  # (S,) environments sent one step back after a failed search
-    plan_transitions: np.ndarray  # (S,) stored vehicle transitions whose action was planned
-
-    @staticmethod
-    def zeros(seeds: int) -> "Tally":
-        return Tally(*(np.zeros(seeds, np.int64) for _ in Tally._fields))
-
-    @staticmethod
-    def from_record(record: dict) -> "Tally":
-        return Tally(*(np.asarray(record[f"{name}_per_seed"], np.int64)
-                       for name in Tally._fields))
-
-    def add(self, **counts) -> "Tally":
-        return self._replace(**{name: getattr(self, name) + np.asarray(value, np.int64)
-                                for name, value in counts.items()})
 
 
 def _solve_batch(task):
@@ -552,7 +611,7 @@ class MFS(NamedTuple):
     init: Callable  # carry -> MFSState (S, ...)
     chunk: Callable  # carry, cycle, uniform, expert -> carry, Report (S, ...)
     resolve: Callable  # carry, Decisions (S, E, ...) -> carry
-    finish: Callable  # carry, cycle -> carry, Chunk (S, T, E, ...), counts
+    finish: Callable  # carry, cycle -> carry, Trajectory (S, T, E, ...), counts
     mfs_cfg: MFSConfig
     expert: bool
     horizon: int  # plan horizon H
@@ -561,7 +620,7 @@ class MFS(NamedTuple):
 
 def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
              sac: SAC | None = None, expert: bool = False, cycles: int = 1) -> MFS:
-    """Jit and vmap over seeds the functions of `make_rollout` (expert: act with
+    """Jit and vmap over seeds the functions of `make_seed_rollout` (expert: act with
     sac.act_mean of the expert's parameters instead of plans; cycles: the run's, for the
     search gate).
 
@@ -570,33 +629,36 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
     step, copying the episode buffers (4x slower at E = 1024).
     """
     traces = Counter()
-    seed = make_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
-                        traces, cycles)
-    horizon = mfs_cfg.plan_horizon(env.cfg.max_steps)
-
-    def chunk(carry: TrainCarry, cycle, uniform, expert_params):
-        """Up to chunk_steps steps of every seed; a seed stops early when its cycle is
-        complete or nothing of it can step."""
-        traces["chunk"] += 1
-        limit = cycle + mfs_cfg.run_ahead
-        params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
-        seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
-        loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
-                carry.explore)
-        loop = jax.lax.while_loop(
-            lambda loop: jnp.any(seeds(seed.go_on, None, None)(loop, cycle, limit)),
-            lambda loop: seeds(seed.step, ExploreParams(0, None), None, None, None)(
-                loop, params, cycle, limit, expert_params), loop)
-        _, env_state, obs, key, state = loop
-        return (carry.replace(env_state=env_state, obs=obs, key=key, explore=state),
-                seeds(seed.report, None, None)(loop, cycle, limit))
-
+    seed = make_seed_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
+                             traces, cycles)
+    chunk = functools.partial(_run_chunk, seed, mfs_cfg.run_ahead, traces)
     return MFS(
         seed=seed, init=jax.jit(jax.vmap(seed.init)),
         chunk=jax.jit(chunk, donate_argnums=0),
         resolve=jax.jit(jax.vmap(seed.resolve), donate_argnums=0),
         finish=jax.jit(jax.vmap(seed.finish, in_axes=(0, None)), donate_argnums=0),
-        mfs_cfg=mfs_cfg, expert=expert, horizon=horizon, traces=traces)
+        mfs_cfg=mfs_cfg, expert=expert, horizon=mfs_cfg.plan_horizon(env.cfg.max_steps),
+        traces=traces)
+
+
+def _run_chunk(seed: SeedRollout, run_ahead: int, traces: Counter, carry: TrainCarry, cycle,
+               uniform, expert_params):
+    """Up to chunk_length steps of every seed; a seed stops early when its cycle is
+    complete or nothing of it can step. -> carry, Report (S, ...)"""
+    traces["chunk"] += 1
+    last_episode = cycle + run_ahead
+    params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
+    seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
+    loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
+            carry.explore)
+    loop = jax.lax.while_loop(
+        lambda loop: jnp.any(seeds(seed.chunk_continues, None, None)(loop, cycle,
+                                                                     last_episode)),
+        lambda loop: seeds(seed.step, ExploreParams(0, None), None, None, None)(
+            loop, params, cycle, last_episode, expert_params), loop)
+    _, env_state, obs, key, state = loop
+    return (carry.replace(env_state=env_state, obs=obs, key=key, explore=state),
+            seeds(seed.report, None, None)(loop, cycle, last_episode))
 
 
 def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFlags,
@@ -640,7 +702,7 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
 def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, uniform,
               expert_params, tally: Tally, timings: Counter | None = None):
     """Cycle `cycle` (counted from carry.explore's init): chunks until every environment has
-    finished that episode, the host deciding each chunk's puzzles. -> carry, Chunk
+    finished that episode, the host deciding each chunk's puzzles. -> carry, Trajectory
     (S, T, E, ...), tally.
 
     With overlap_search the puzzles of a chunk are decided while the next chunk runs on the
@@ -651,127 +713,66 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
     """
     cycle_arg = jnp.int32(cycle)
     timings = Counter() if timings is None else timings
-    clock = time.perf_counter
     pending = None  # (paused (S, E), their puzzles) not decided yet
     last_lf = np.zeros(carry.key.shape[0], np.int64)  # the cycle's last search, per seed
-
-    def settle(carry, pending, tally):
-        started = clock()
-        decisions, counts, last = decide(mfs, solver, *pending, mfs.mfs_cfg.expert_horizon)
-        last_lf[last["searched"]] = last["lf_steps"][last["searched"]]
-        timings["search"] += clock() - started
-        started = clock()
-        carry = mfs.resolve(carry, decisions)
-        timings["resolve"] += clock() - started
-        return carry, tally.add(**counts)
-
     while True:
         carry, report = mfs.chunk(carry, cycle_arg, uniform, expert_params)
         decided = np.zeros(1, bool)
         if pending is not None:  # the chunk is running meanwhile
-            carry, tally = settle(carry, pending, tally)
+            carry, tally = _decide_and_resolve(mfs, solver, carry, pending, tally, last_lf,
+                                               timings)
             decided, pending = pending[0], None
-        started = clock()
+        started = time.perf_counter()
         paused, complete, steps = jax.device_get(report)
-        timings["rollout"] += clock() - started
+        timings["rollout"] += time.perf_counter() - started
         timings["chunks"] += 1
         timings["steps"] += int(steps[0])
         new = paused & ~decided  # the chunk ended before the rewinds just queued
         if new.any():
             pending = (new, jax.device_get(carry.explore.puzzle))
             if not mfs.mfs_cfg.overlap_search or complete.all():
-                carry, tally = settle(carry, pending, tally)
+                carry, tally = _decide_and_resolve(mfs, solver, carry, pending, tally,
+                                                   last_lf, timings)
                 pending = None
         if complete.all():
             break
-    carry, chunk, counts = mfs.finish(carry, cycle_arg)
+    carry, trajectory, counts = mfs.finish(carry, cycle_arg)
     hf, planned, gated_out = jax.device_get(counts)
-    return carry, chunk, tally.add(hf_samples=hf, plan_transitions=planned,
-                                   puzzles_gated_out=gated_out, lf_samples_as_authors=last_lf)
+    return carry, trajectory, tally.add(hf_samples=hf, plan_transitions=planned,
+                                        puzzles_gated_out=gated_out,
+                                        lf_samples_as_authors=last_lf)
 
 
-def load_expert(path: str, template):
-    """Actor parameters a previous run saved (`mfsjax.train.train` writes actor.msgpack),
-    checked against `template` (this run's actor: the same network sizes)."""
-    file = Path(path)
-    if not file.is_file():
-        raise ValueError(f"MFSConfig.expert_path={path!r} is invalid: allowed the path of an "
-                         f"actor saved by a previous run (its run directory's actor.msgpack)")
-    try:
-        params = serialization.from_bytes(template, file.read_bytes())
-    except Exception as error:  # msgpack or structure errors alike
-        raise ValueError(f"MFSConfig.expert_path={path!r} is invalid: not an actor of this "
-                         f"network ({error})") from None
-    shapes = lambda tree: {jax.tree_util.keystr(k): np.shape(x)
-                           for k, x in jax.tree_util.tree_leaves_with_path(tree)}
-    want, got = shapes(template), shapes(params)
-    if want != got:
-        differ = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))[:3]
-        raise ValueError(
-            f"MFSConfig.expert_path={path!r} is invalid: its actor is another network than this "
-            f"run's (agent.hidden?): " + ", ".join(
-                f"{k} {got.get(k)} (this run: {want.get(k)})" for k in differ))
-    return jax.tree.map(jnp.asarray, params)
+def _decide_and_resolve(mfs: MFS, solver: Solver | None, carry: TrainCarry, pending,
+                        tally: Tally, last_lf: np.ndarray, timings: Counter):
+    """Decide the pending puzzles (paused (S, E), their PuzzleFlags) and dispatch the rewinds
+    -> carry, tally; last_lf (S,) takes each seed's last search's LF steps."""
+    started = time.perf_counter()
+    decisions, counts, last = decide(mfs, solver, *pending, mfs.mfs_cfg.expert_horizon)
+    last_lf[last["searched"]] = last["lf_steps"][last["searched"]]
+    timings["search"] += time.perf_counter() - started
+    started = time.perf_counter()
+    carry = mfs.resolve(carry, decisions)
+    timings["resolve"] += time.perf_counter() - started
+    return carry, tally.add(**counts)
 
 
-@functools.cache
-def sample_costs(sim_cfg: sim.SimConfig) -> dict:
-    """C_H and C_L, microseconds per HF and LF environment step at E = 1.
-
-    From benchmarks/results/sim_bench.json (its jax rows for 128 rays with 10 sub-steps and for
-    no rays with 1) when it is there, else measured now on a naive-policy episode of
-    sim_cfg.hf() and sim_cfg.lf().
-    """
-    if SIM_BENCH.is_file():
-        bench = json.loads(SIM_BENCH.read_text())
-        rows = {(r["n_laser"], r["substeps"]): r["jax_us_per_transition"]
-                for r in bench.get("throughput", []) if r.get("n_envs") == 1}
-        if (128, 10) in rows and (0, 1) in rows:
-            return {"c_hf_us": rows[(128, 10)], "c_lf_us": rows[(0, 1)],
-                    "source": str(SIM_BENCH.relative_to(SIM_BENCH.parents[2])),
-                    "n_vehicles": bench.get("meta", {}).get("n_vehicles")}
-    measured = {name: _us_per_step(cfg) for name, cfg in (("c_hf_us", sim_cfg.hf()),
-                                                          ("c_lf_us", sim_cfg.lf()))}
-    return {**measured, "source": "measured at startup", "n_vehicles": sim_cfg.n_vehicles}
+def mfs_explorer(mfs: MFS, solver: Solver) -> Explorer:
+    """Method mfs: every cycle is `run_cycle` with the solver's searches; close() ends the
+    solver's pool."""
+    def run(carry, cycle, uniform, tally):
+        return run_cycle(mfs, solver, carry, cycle, uniform, None, tally)
+    return Explorer(init=lambda: None, run_cycle=run, close=solver.close)
 
 
-def _us_per_step(cfg: sim.SimConfig, steps: int = 100, repeats: int = 5) -> float:
-    """Wall time per step of one environment under the naive policy (warm, best of repeats)."""
-    @jax.jit
-    def episode(state):
-        def body(state, _):
-            state, _ = sim.step(state, sim.naive_policy(state, cfg), cfg)
-            return state, sim.observe(state, cfg)
-        return jax.lax.scan(body, state, None, length=steps)[1]
-    state = sim.reset(jax.random.PRNGKey(0), cfg)
-    jax.block_until_ready(episode(state))
-    best = math.inf
-    for _ in range(repeats):
-        started = time.perf_counter()
-        jax.block_until_ready(episode(state))
-        best = min(best, time.perf_counter() - started)
-    return 1e6 * best / steps
+def expert_explorer(mfs: MFS, expert_path: str, template: Callable) -> Explorer:
+    """Method expert: init() loads the actor at expert_path (checked against template(), this
+    run's actor), and every cycle is `run_cycle` with its mean action for the dep vehicles."""
+    expert = {}
 
+    def init():
+        expert["params"] = load_expert(expert_path, template())
 
-def cost_record(tally: Tally, costs: dict) -> dict:
-    """The data cost n_HF C_H + n_LF C_L (measured C, and at the paper's ratio 36, in HF
-    samples), with the counts; means over seeds and per seed."""
-    hf, lf = tally.hf_samples.astype(float), tally.lf_samples.astype(float)
-    measured = hf * costs["c_hf_us"] + lf * costs["c_lf_us"]
-    share = lambda c_lf, c_hf: np.divide(lf * c_lf, hf * c_hf, out=np.zeros_like(hf),
-                                         where=hf > 0)
-    record = {}
-    for name in Tally._fields:
-        values = getattr(tally, name)
-        record[name] = _mean(values)
-        record[f"{name}_per_seed"] = values.tolist()
-    return {**record,
-            "data_cost_us": float(measured.mean()),
-            "data_cost_hf_ratio36": float((hf + lf / PAPER_COST_RATIO).mean()),
-            "lf_cost_share": float(share(costs["c_lf_us"], costs["c_hf_us"]).mean()),
-            "lf_cost_share_ratio36": float(share(1.0, PAPER_COST_RATIO).mean())}
-
-
-def _mean(values: np.ndarray):
-    """An int when every seed has the same count (as sac's), else the float mean."""
-    return int(values[0]) if (values == values[0]).all() else float(values.mean())
+    def run(carry, cycle, uniform, tally):
+        return run_cycle(mfs, None, carry, cycle, uniform, expert["params"], tally)
+    return Explorer(init=init, run_cycle=run, close=lambda: None)

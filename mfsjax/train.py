@@ -1,5 +1,4 @@
-"""The training loop of the paper's protocol (Algorithm 1, SPEC §7) for the methods sac, mfs and
-expert; the MFS rollout (mixed policy, puzzles, rewinds, search) is `mfsjax.mfs`.
+"""The training loop of the paper's protocol for the methods sac, mfs and expert.
 
 A cycle rolls out `steps_per_cycle` HF transitions in each of E environments, stores every
 vehicle's transition in the replay buffer and runs `updates_per_cycle` SAC updates; an epoch is
@@ -9,14 +8,15 @@ vmapped over a leading seed axis, and seeds and environments are sharded over th
 
 The pieces are pure jitted functions of a `TrainCarry` (`rollout_chunk`, `store_chunk`,
 `update_k`, `evaluate`) and `train` is the thin host loop between them (evaluation, metrics,
-checkpoints, progress); methods mfs and expert replace `rollout_chunk` by the chunked MFS
-rollout of `mfsjax.mfs`, the rest is shared. The acting policy is any
-`policy(params, obs, env_state, key) -> action`.
+checkpoints, progress). How a cycle explores is the method's `Explorer` (`mfsjax.rollout`,
+built from the trainer by `EXPLORERS`): sac's rolls out with `rollout_chunk`, mfs's and
+expert's run the chunked MFS rollout of `mfsjax.mfs`; the rest is shared.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -27,20 +27,24 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mfsjax import sim
-from mfsjax.env import EnvState, NavigationEnv
-from mfsjax.sac import (SAC, AgentState, ReplayBuffer, SACConfig, Transition, UpdateMetrics,
-                        buffer_add, buffer_init, make_sac)
-from mfsjax.validation import checker, is_int
+from mfsjax import mfs, sim
+from mfsjax.actors import save_actors
+from mfsjax.env import NavigationEnv
+from mfsjax.mfs import MFS, MFSConfig
+from mfsjax.rollout import (Explorer, ExploreParams, TrainCarry, Trajectory, explore_policy,
+                            make_policy_rollout, sac_explorer)
+from mfsjax.sac import SAC, SACConfig, UpdateMetrics, buffer_add, buffer_init, make_sac
+from mfsjax.tally import Tally, cost_record, sample_costs
+from mfsjax.validation import ConfigError, checker, is_int, is_real
 
 Array = Any
 METHODS = ("sac", "mfs", "expert")
 EVAL_SEED = 7919  # the evaluation scenes: the same for every epoch, method and training seed
 COUNTS = ("hf_samples", "lf_samples", "lf_samples_as_authors", "puzzles_found",
-          "puzzles_gated_out", "puzzles_solved", "rewinds", "retries", "plan_transitions", "data_cost_us", "data_cost_hf_ratio36", "lf_cost_share",
+          "puzzles_gated_out", "puzzles_solved", "rewinds", "retries", "plan_transitions",
+          "data_cost_us", "data_cost_hf_ratio36", "lf_cost_share",
           "lf_cost_share_ratio36")  # per epoch in results.json (cumulative, mean over seeds)
 
 
@@ -63,6 +67,8 @@ class TrainConfig:
     num_envs: int = 1  # E environments rolled out together
     checkpoint_every: int = 10  # epochs between checkpoints (0: none); the last is always saved
     keep_checkpoints: int = 1  # the latest is all resume needs; the buffer is ~105 MB a seed
+    c_hf_us: float = 0.0  # C_H, microseconds per HF step for the data cost (0: measured)
+    c_lf_us: float = 0.0  # C_L, microseconds per LF step (0: measured)
 
     def __post_init__(self) -> None:
         _check(self.method in METHODS, "method", self.method, f"one of {METHODS}")
@@ -70,14 +76,17 @@ class TrainConfig:
                     "num_envs", "keep_checkpoints")
         for name in positive + ("seed", "updates_per_cycle", "checkpoint_every"):
             value = getattr(self, name)
-            _check(isinstance(value, int) and not isinstance(value, bool), name, value,
-                     "an int")
+            _check(is_int(value), name, value, "an int")
         for name in positive:
             _check(getattr(self, name) >= 1, name, getattr(self, name), "an int >= 1")
         for name in ("seed", "updates_per_cycle", "checkpoint_every"):
             _check(getattr(self, name) >= 0, name, getattr(self, name), "an int >= 0")
         _check(self.cycles % self.eval_every == 0, "cycles", self.cycles,
-                 f"a multiple of eval_every ({self.eval_every})")
+               f"a multiple of eval_every ({self.eval_every})")
+        for name in ("c_hf_us", "c_lf_us"):
+            value = getattr(self, name)
+            _check(is_real(value) and value >= 0, name, value,
+                   "a finite number >= 0 (0: measured at start-up)")
 
     @property
     def epochs(self) -> int:
@@ -93,45 +102,13 @@ def check_compatible(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SA
     expert; None is the default one)."""
     rows = train_cfg.steps_per_cycle * train_cfg.num_envs * sim_cfg.n_vehicles
     if sac_cfg.buffer_size < rows:
-        raise ValueError(
-            f"SACConfig.buffer_size={sac_cfg.buffer_size} is invalid: allowed >= the rows one "
-            f"cycle stores (steps_per_cycle * num_envs * n_vehicles = {rows})")
+        raise ConfigError("SACConfig", "buffer_size", sac_cfg.buffer_size,
+                          f">= the rows one cycle stores (steps_per_cycle * num_envs * "
+                          f"n_vehicles = {rows})")
     if train_cfg.method != "sac":
-        from mfsjax import mfs  # mfs builds on this module
-        mfs.check_mfs(train_cfg.method, mfs_cfg or mfs.MFSConfig(), train_cfg.steps_per_cycle,
+        mfs.check_mfs(train_cfg.method, mfs_cfg or MFSConfig(), train_cfg.steps_per_cycle,
                       sim_cfg.max_steps, sac_cfg.buffer_size, train_cfg.num_envs,
                       sim_cfg.n_vehicles)
-
-
-@struct.dataclass
-class TrainCarry:
-    """Everything one seed's run carries; vmapped runs add a leading (seeds,) axis."""
-
-    agent: AgentState  # SAC parameters, targets, temperature, optimisers, update count
-    buffer: ReplayBuffer  # (capacity, ...) per-vehicle transitions
-    env_state: EnvState  # (E, ...) the environments
-    obs: Array  # (E, n, obs_dim) their current observations
-    key: Array  # (2,) uint32 the run's PRNG key
-    env_steps: Array  # () int32 steps stored per environment (sac: every HF step taken)
-    explore: Any = None  # methods mfs and expert: the MFS rollout's state (mfsjax.mfs.MFSState)
-
-
-class Chunk(NamedTuple):
-    """What a rollout of T steps in E environments saw (leading (T, E) axes)."""
-
-    transitions: Transition  # (T, E, n, ...) per-vehicle transitions, next_obs before a reset
-    sim: sim.SimState  # (T, E, ...) the simulator state each step started from
-    t: Array  # (T, E) the episode step each step started from
-    crashed: Array  # (T, E, n) bool
-    arrived: Array  # (T, E, n) bool
-    shaping: Array  # (T, E, n) the progress part of the reward
-    truncated: Array  # (T, E) bool: the episode ended at this step (the env was then reset)
-    finite: Array  # () bool: every action was finite
-
-
-class ExploreParams(NamedTuple):
-    actor: Any  # actor parameters
-    uniform: Array  # () bool: warm-up, act uniformly at random
 
 
 class EvalMetrics(NamedTuple):
@@ -151,15 +128,6 @@ class CycleMetrics(NamedTuple):
     crashes: Array  # () crashes per vehicle per episode
 
 
-def explore_policy(sac: SAC) -> Callable:
-    """The SAC acting policy: a tanh-Gaussian sample, or uniform actions during warm-up."""
-    def policy(params: ExploreParams, obs, env_state, key):
-        k_uniform, k_actor = jax.random.split(key)
-        uniform = jax.random.uniform(k_uniform, obs.shape[:-1] + (2,), minval=-1.0, maxval=1.0)
-        return jnp.where(params.uniform, uniform, sac.act(params.actor, obs, k_actor))
-    return policy
-
-
 class EvalParams(NamedTuple):
     actor: Any  # actor parameters
     naive: Array  # () bool: evaluate the naive policy instead (the reference for reaches)
@@ -174,53 +142,20 @@ def eval_policy(sac: SAC, sim_cfg: sim.SimConfig) -> Callable:
     return policy
 
 
-def make_rollout(env: NavigationEnv, policy: Callable, steps: int) -> Callable:
-    """rollout(policy_params, env_state (E), obs (E, n, o), key) -> (env_state, obs), Chunk.
-
-    Environments whose episode is truncated are reset after storing the transition, whose
-    next_obs stays the observation at the time limit (bootstrapped through, not terminal).
-    """
-    def rollout(params, env_state: EnvState, obs, key):
-        num_envs = obs.shape[0]
-
-        def body(carry, step_key):
-            env_state, obs = carry
-            k_act, k_step, k_reset = jax.random.split(step_key, 3)
-            action = policy(params, obs, env_state, k_act)
-            next_obs, next_state, reward, terminated, truncated, info = jax.vmap(env.step)(
-                jax.random.split(k_step, num_envs), env_state, action)
-            reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
-            pick = lambda fresh, old: jnp.where(
-                truncated.reshape(truncated.shape + (1,) * (old.ndim - 1)), fresh, old)
-            carry = (jax.tree.map(pick, reset_state, next_state), pick(reset_obs, next_obs))
-            record = Chunk(
-                transitions=Transition(obs=obs, action=action, reward=reward, next_obs=next_obs,
-                                       terminated=terminated),
-                sim=env_state.sim, t=env_state.t, crashed=info["crashed"],
-                arrived=info["arrived"], shaping=info["shaping"], truncated=truncated,
-                finite=jnp.all(jnp.isfinite(action)))
-            return carry, record
-
-        (env_state, obs), chunk = jax.lax.scan(body, (env_state, obs),
-                                               jax.random.split(key, steps))
-        return (env_state, obs), chunk._replace(finite=jnp.all(chunk.finite))
-    return rollout
-
-
 def make_evaluate(env: NavigationEnv, policy: Callable, episodes: int) -> Callable:
     """evaluate(policy_params) -> EvalMetrics over the fixed evaluation scenes (EVAL_SEED)."""
     steps = env.cfg.max_steps
-    rollout = make_rollout(env, policy, steps)
+    rollout = make_policy_rollout(env, policy, steps)
     episode_keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), episodes + 1)
 
     def evaluate(params) -> EvalMetrics:
         obs, env_state = jax.vmap(env.reset)(episode_keys[1:])
-        _, chunk = rollout(params, env_state, obs, episode_keys[0])
-        reward = chunk.transitions.reward
+        _, episodes = rollout(params, env_state, obs, episode_keys[0])
+        reward = episodes.transitions.reward
         return EvalMetrics(score=jnp.sum(reward, axis=(0, 2)),
-                           score_unshaped=jnp.sum(reward - chunk.shaping, axis=(0, 2)),
-                           reaches=jnp.sum(chunk.arrived, axis=0),
-                           crashes=jnp.sum(chunk.crashed, axis=0))
+                           score_unshaped=jnp.sum(reward - episodes.shaping, axis=(0, 2)),
+                           reaches=jnp.sum(episodes.arrived, axis=0),
+                           crashes=jnp.sum(episodes.crashed, axis=0))
     return evaluate
 
 
@@ -230,14 +165,14 @@ class Trainer(NamedTuple):
     sac: SAC
     env: NavigationEnv
     init: Callable  # keys (S, 2) -> TrainCarry
-    rollout_chunk: Callable  # carry, uniform (bool) -> carry, Chunk (S, T, E, ...)
-    store_chunk: Callable  # carry, Chunk -> carry with the chunk's transitions in the buffer
+    rollout_chunk: Callable  # carry, uniform (bool) -> carry, Trajectory (S, T, E, ...): a cycle
+    store_chunk: Callable  # carry, Trajectory -> carry with its transitions in the buffer
     update_k: Callable  # carry -> carry, UpdateMetrics (S, K)
     evaluate: Callable  # actor params (S, ...), naive (bool) -> EvalMetrics (S, episodes, ...)
-    cycle_metrics: Callable  # Chunk -> CycleMetrics (S,)
+    cycle_metrics: Callable  # Trajectory -> CycleMetrics (S,)
     shard: Callable  # carry -> the carry placed on the mesh
     mesh: Mesh
-    mfs: Any = None  # mfsjax.mfs.MFS: the MFS rollout (methods mfs and expert), else None
+    mfs: MFS | None = None  # the MFS rollout (methods mfs and expert), else None
 
 
 def make_mesh(seeds: int, num_envs: int, devices=None) -> Mesh:
@@ -261,86 +196,122 @@ def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
         explore=jax.tree.map(lambda _: by_seed, carry.explore))
 
 
+def _init_seed(env: NavigationEnv, sac: SAC, sac_cfg: SACConfig, num_envs: int,
+               mfs_rollout: MFS | None, key) -> TrainCarry:
+    """One seed's fresh carry: SAC's parameters, an empty buffer, E reset environments and,
+    for mfs and expert, the MFS rollout's state."""
+    key, k_agent, k_env = jax.random.split(key, 3)
+    obs, env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
+    carry = TrainCarry(agent=sac.init(k_agent),
+                       buffer=buffer_init(sac_cfg.buffer_size, env.obs_dim, env.action_dim),
+                       env_state=env_state, obs=obs, key=key, env_steps=jnp.int32(0))
+    return carry.replace(explore=mfs_rollout.seed.init(carry)) if mfs_rollout else carry
+
+
+def _rollout_seed(rollout: Callable, steps: int, carry: TrainCarry, uniform):
+    """One seed's cycle of `steps` steps under the SAC acting policy -> carry, Trajectory."""
+    params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
+    key, k_roll = jax.random.split(carry.key)
+    (env_state, obs), trajectory = rollout(params, carry.env_state, carry.obs, k_roll)
+    carry = carry.replace(env_state=env_state, obs=obs, key=key,
+                          env_steps=carry.env_steps + steps)
+    return carry, trajectory
+
+
+def _store_seed(carry: TrainCarry, trajectory: Trajectory) -> TrainCarry:
+    """One seed's trajectory's per-vehicle transitions appended to its replay buffer."""
+    rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), trajectory.transitions)
+    return carry.replace(buffer=buffer_add(carry.buffer, rows))
+
+
+def _update_seed(sac: SAC, updates: int, carry: TrainCarry):
+    """One seed's `updates` SAC updates -> carry, UpdateMetrics (K,)."""
+    key, k_update = jax.random.split(carry.key)
+    agent, metrics = sac.update_k(carry.agent, carry.buffer, k_update, updates)
+    return carry.replace(agent=agent, key=key), metrics
+
+
+def _cycle_metrics_seed(episodes: float, trajectory: Trajectory) -> CycleMetrics:
+    """One seed's training-side numbers of a cycle of `episodes` vehicle episodes."""
+    return CycleMetrics(reward=jnp.mean(trajectory.transitions.reward),
+                        reaches=jnp.sum(trajectory.arrived) / episodes,
+                        crashes=jnp.sum(trajectory.crashed) / episodes)
+
+
+def _seeded(constrain: Callable, fn: Callable, carry_out: bool = True, in_axes=0) -> Callable:
+    """fn of one seed, vmapped over seeds and jitted; with carry_out its first argument and
+    output are a TrainCarry, donated and constrained to the carry's sharding."""
+    batched = jax.vmap(fn, in_axes=in_axes)
+    if not carry_out:
+        return jax.jit(batched)
+
+    def run(carry, *args):
+        out = batched(carry, *args)
+        return (constrain(out[0]),) + out[1:] if isinstance(out, tuple) else constrain(out)
+    return jax.jit(run, donate_argnums=0)
+
+
 def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
                  devices=None, mfs_cfg=None) -> Trainer:
     """mfs_cfg: the MFSConfig of methods mfs and expert (None: the default one)."""
     check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
+    mfs_cfg = MFSConfig() if mfs_cfg is None else mfs_cfg
     env = NavigationEnv(sim_cfg)
     sac = make_sac(sac_cfg, env.obs_dim, env.action_dim)
-    rollout = make_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle)
+    rollout = make_policy_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle)
     evaluate_one = make_evaluate(env, eval_policy(sac, sim_cfg), train_cfg.eval_episodes)
     mesh = make_mesh(train_cfg.seeds, train_cfg.num_envs, devices)
     num_envs, n = train_cfg.num_envs, sim_cfg.n_vehicles
-
-    explorer = _make_mfs(train_cfg, env, sac, mfs_cfg)
-
-    def init_one(key) -> TrainCarry:
-        key, k_agent, k_env = jax.random.split(key, 3)
-        obs, env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
-        carry = TrainCarry(agent=sac.init(k_agent),
-                           buffer=buffer_init(sac_cfg.buffer_size, env.obs_dim, env.action_dim),
-                           env_state=env_state, obs=obs, key=key, env_steps=jnp.int32(0))
-        return carry.replace(explore=explorer.seed.init(carry)) if explorer else carry
-
-    def rollout_one(carry: TrainCarry, uniform):
-        params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
-        key, k_roll = jax.random.split(carry.key)
-        (env_state, obs), chunk = rollout(params, carry.env_state, carry.obs, k_roll)
-        carry = carry.replace(env_state=env_state, obs=obs, key=key,
-                              env_steps=carry.env_steps + train_cfg.steps_per_cycle)
-        return carry, chunk
-
-    def store_one(carry: TrainCarry, chunk: Chunk):
-        rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), chunk.transitions)
-        return carry.replace(buffer=buffer_add(carry.buffer, rows))
-
-    def update_one(carry: TrainCarry):
-        key, k_update = jax.random.split(carry.key)
-        agent, metrics = sac.update_k(carry.agent, carry.buffer, k_update,
-                                      train_cfg.updates_per_cycle)
-        return carry.replace(agent=agent, key=key), metrics
-
-    def cycle_metrics_one(chunk: Chunk) -> CycleMetrics:
-        episodes = num_envs * n * train_cfg.steps_per_cycle / sim_cfg.max_steps
-        return CycleMetrics(reward=jnp.mean(chunk.transitions.reward),
-                            reaches=jnp.sum(chunk.arrived) / episodes,
-                            crashes=jnp.sum(chunk.crashed) / episodes)
-
-    abstract = jax.eval_shape(jax.vmap(init_one), jax.ShapeDtypeStruct((train_cfg.seeds, 2),
+    mfs_rollout = _make_mfs(train_cfg, env, sac, mfs_cfg)
+    init_seed = functools.partial(_init_seed, env, sac, sac_cfg, num_envs, mfs_rollout)
+    abstract = jax.eval_shape(jax.vmap(init_seed), jax.ShapeDtypeStruct((train_cfg.seeds, 2),
                                                                          jnp.uint32))
     sharding = carry_sharding(abstract, mesh)
     constrain = lambda carry: jax.lax.with_sharding_constraint(carry, sharding)
-
-    def seeded(fn, carry_out=True, in_axes=0):
-        batched = jax.vmap(fn, in_axes=in_axes)
-        if not carry_out:
-            return jax.jit(batched)
-
-        def run(carry, *args):
-            out = batched(carry, *args)
-            return (constrain(out[0]),) + out[1:] if isinstance(out, tuple) else constrain(out)
-        return jax.jit(run, donate_argnums=0)
-
+    seeded = functools.partial(_seeded, constrain)
+    episodes = num_envs * n * train_cfg.steps_per_cycle / sim_cfg.max_steps
     return Trainer(
         sac=sac, env=env,
-        init=jax.jit(lambda keys: constrain(jax.vmap(init_one)(keys))),
-        rollout_chunk=seeded(rollout_one, in_axes=(0, None)),
-        store_chunk=seeded(store_one),
-        update_k=seeded(update_one),
+        init=jax.jit(lambda keys: constrain(jax.vmap(init_seed)(keys))),
+        rollout_chunk=seeded(functools.partial(_rollout_seed, rollout,
+                                               train_cfg.steps_per_cycle), in_axes=(0, None)),
+        store_chunk=seeded(_store_seed),
+        update_k=seeded(functools.partial(_update_seed, sac, train_cfg.updates_per_cycle)),
         evaluate=seeded(lambda actor, naive: evaluate_one(EvalParams(actor, naive)),
                         carry_out=False, in_axes=(0, None)),
-        cycle_metrics=seeded(cycle_metrics_one, carry_out=False),
+        cycle_metrics=seeded(functools.partial(_cycle_metrics_seed, episodes),
+                             carry_out=False),
         shard=lambda carry: jax.device_put(carry, sharding),
-        mesh=mesh, mfs=explorer)
+        mesh=mesh, mfs=mfs_rollout)
 
 
-def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC, mfs_cfg):
+def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC,
+              mfs_cfg: MFSConfig) -> MFS | None:
+    """The compiled MFS rollout of methods mfs and expert; None for sac."""
     if train_cfg.method == "sac":
         return None
-    from mfsjax import mfs  # mfs builds on this module
-    return mfs.make_mfs(env, explore_policy(sac), mfs_cfg or mfs.MFSConfig(),
-                        train_cfg.num_envs, sac, expert=train_cfg.method == "expert",
-                        cycles=train_cfg.cycles)
+    return mfs.make_mfs(env, explore_policy(sac), mfs_cfg, train_cfg.num_envs, sac,
+                        expert=train_cfg.method == "expert", cycles=train_cfg.cycles)
+
+
+def _sac_explorer(trainer: Trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig,
+                  mfs_cfg: MFSConfig) -> Explorer:
+    return sac_explorer(trainer.rollout_chunk, train_cfg.steps_per_cycle * train_cfg.num_envs)
+
+
+def _mfs_explorer(trainer: Trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig,
+                  mfs_cfg: MFSConfig) -> Explorer:
+    return mfs.mfs_explorer(trainer.mfs, mfs.Solver(sim_cfg, mfs_cfg))
+
+
+def _expert_explorer(trainer: Trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig,
+                     mfs_cfg: MFSConfig) -> Explorer:
+    template = lambda: trainer.sac.networks.actor_init(jax.random.PRNGKey(0))
+    return mfs.expert_explorer(trainer.mfs, mfs_cfg.expert_path, template)
+
+
+# method -> (trainer, train_cfg, sim_cfg, mfs_cfg) -> its Explorer for one train() call
+EXPLORERS = {"sac": _sac_explorer, "mfs": _mfs_explorer, "expert": _expert_explorer}
 
 
 def seed_keys(train_cfg: TrainConfig):
@@ -349,9 +320,9 @@ def seed_keys(train_cfg: TrainConfig):
     return jnp.stack([jax.random.PRNGKey(train_cfg.seed + i) for i in range(train_cfg.seeds)])
 
 
-def raise_if_nonfinite_actions(chunk: Chunk, cycle: int) -> None:
+def raise_if_nonfinite_actions(trajectory: Trajectory, cycle: int) -> None:
     """Stop before a rollout with a non-finite action is stored."""
-    finite = np.asarray(chunk.finite)  # (S,)
+    finite = np.asarray(trajectory.finite)  # (S,)
     if not finite.all():
         raise FloatingPointError(
             f"non-finite action in the rollout of cycle {cycle} (seed index "
@@ -383,7 +354,8 @@ def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_m
     reaches = np.asarray(eval_metrics.reaches).mean(axis=(1, 2))  # per vehicle per episode
     crashes = np.asarray(eval_metrics.crashes).mean(axis=(1, 2))
     env_steps = int(np.asarray(carry.env_steps)[0])
-    stack = lambda records, name: float(np.mean([np.asarray(getattr(r, name)) for r in records]))
+    mean_of = lambda records, name: float(np.mean([np.asarray(getattr(r, name))
+                                                   for r in records]))
     return {
         "epoch": epoch, "cycles": epoch * train_cfg.eval_every,
         "stored_samples": env_steps * train_cfg.num_envs, **counts,
@@ -391,10 +363,10 @@ def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_m
         "score": score.tolist(), "score_unshaped": unshaped.tolist(),
         "score_unshaped_mean": float(unshaped.mean()),
         "reaches_per_episode": reaches.tolist(), "crashes_per_episode": crashes.tolist(),
-        "train_reward": stack(cycle_metrics, "reward"),
-        "train_reaches_per_episode": stack(cycle_metrics, "reaches"),
-        "train_crashes_per_episode": stack(cycle_metrics, "crashes"),
-        **({name: stack(update_metrics, name) for name in
+        "train_reward": mean_of(cycle_metrics, "reward"),
+        "train_reaches_per_episode": mean_of(cycle_metrics, "reaches"),
+        "train_crashes_per_episode": mean_of(cycle_metrics, "crashes"),
+        **({name: mean_of(update_metrics, name) for name in
             ("critic_loss", "actor_loss", "temperature_loss", "temperature", "entropy", "q")}
            if update_metrics else {}),
         "updates": int(np.asarray(carry.agent.updates)[0]),
@@ -405,7 +377,7 @@ def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_m
 def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
           run_dir: Path | None = None, resume: bool = False, stop_after: int | None = None,
           progress: bool = True, trainer: Trainer | None = None,
-          mfs_cfg=None) -> tuple[dict, TrainCarry]:
+          mfs_cfg: MFSConfig | None = None) -> tuple[dict, TrainCarry]:
     """Train `train_cfg.seeds` seeds together; returns (results dict, final TrainCarry).
 
     With run_dir: metrics.jsonl (one line per epoch), orbax checkpoints in checkpoints/, and
@@ -415,33 +387,22 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     after that many epochs in total (a checkpoint is saved), as a job with a time limit would.
     mfs_cfg: the `mfsjax.mfs.MFSConfig` of methods mfs and expert (None: the default one).
     """
-    from mfsjax import mfs  # mfs builds on this module's pieces
-    mfs_cfg = mfs.MFSConfig() if mfs_cfg is None else mfs_cfg
+    mfs_cfg = MFSConfig() if mfs_cfg is None else mfs_cfg
     check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
     if resume and run_dir is None:
-        raise ValueError("resume=True needs a run directory to resume from")
+        raise ConfigError("", "resume", resume, "with a run directory to resume from")
     started = time.perf_counter()
     trainer = trainer or make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
-    if trainer.mfs is not None and trainer.mfs.mfs_cfg != mfs_cfg:
-        raise ValueError(f"mfs_cfg={mfs_cfg} differs from the trainer's {trainer.mfs.mfs_cfg}")
-    expert = (mfs.load_expert(mfs_cfg.expert_path,
-                              trainer.sac.networks.actor_init(jax.random.PRNGKey(0)))
-              if train_cfg.method == "expert" else None)
-    solver = mfs.Solver(sim_cfg, mfs_cfg) if train_cfg.method == "mfs" else None
-    costs = mfs.sample_costs(sim_cfg)
+    _check_trainer(trainer, mfs_cfg)
+    explorer = EXPLORERS[train_cfg.method](trainer, train_cfg, sim_cfg, mfs_cfg)
+    explorer.init()
+    costs = sample_costs(sim_cfg, train_cfg.c_hf_us, train_cfg.c_lf_us)
     store = CheckpointStore(run_dir, train_cfg.keep_checkpoints) if run_dir else None
     meta = {"config": _config_record(train_cfg, sim_cfg, sac_cfg, mfs_cfg)}
-    carry = trainer.init(seed_keys(train_cfg))
-    history, start_epoch, wall_before = [], 0, 0.0
-    tally = mfs.Tally.zeros(train_cfg.seeds)
-    if resume and store.latest() is not None:
-        carry, saved = store.restore(carry)
-        if _dynamics(saved["config"]) != _dynamics(meta["config"]):
-            raise ValueError(f"resume=True but the run in {run_dir} was made with another "
-                             f"configuration: {saved['config']} (this one: {meta['config']})")
-        history, start_epoch = saved["history"], saved["epoch"]
-        wall_before = history[-1]["wall_time_s"] if history else 0.0
-        tally = mfs.Tally.from_record(history[-1]) if history else tally
+    carry, history, start_epoch, tally = _restore_or_init(trainer, train_cfg, store, meta,
+                                                          resume)
+    wall_before = history[-1]["wall_time_s"] if history else 0.0
+    clock = lambda: wall_before + time.perf_counter() - started
     if run_dir:
         _write_metrics(run_dir / "metrics.jsonl", history)
     naive = jax.tree.map(lambda x: x[0], trainer.evaluate(carry.agent.actor_params, True))
@@ -450,66 +411,110 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     eval_metrics = None
     try:
         for epoch in range(start_epoch + 1, last_epoch + 1):
-            cycle_records, update_records = [], []
-            for cycle in range((epoch - 1) * train_cfg.eval_every, epoch * train_cfg.eval_every):
-                first_step = cycle * train_cfg.steps_per_cycle
-                uniform = jnp.asarray(first_step < sac_cfg.warmup_steps)
-                if trainer.mfs is None:
-                    carry, chunk = trainer.rollout_chunk(carry, uniform)
-                    tally = tally.add(hf_samples=train_cfg.steps_per_cycle * train_cfg.num_envs)
-                else:
-                    carry, chunk, tally = mfs.run_cycle(trainer.mfs, solver, carry, cycle,
-                                                        uniform, expert, tally)
-                raise_if_nonfinite_actions(chunk, cycle)
-                cycle_records.append(trainer.cycle_metrics(chunk))
-                carry = trainer.store_chunk(carry, chunk)
-                warm = first_step + train_cfg.steps_per_cycle >= sac_cfg.warmup_steps
-                if warm and train_cfg.updates_per_cycle > 0:
-                    carry, update_metrics = trainer.update_k(carry)
-                    raise_if_nonfinite_updates(update_metrics, cycle)
-                    update_records.append(update_metrics)
-                bar.update(1)
-            eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
-            record = _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_records,
-                                   update_records, wall_before + time.perf_counter() - started,
-                                   mfs.cost_record(tally, costs))
+            carry, tally, eval_metrics, record = _run_epoch(trainer, explorer, train_cfg, sac_cfg,
+                                                            carry, epoch, tally, costs, clock, bar)
             history.append(record)
-            bar.set_postfix(score=f"{record['score_mean']:.1f}", **(
-                {"solved": f"{record['puzzles_solved']}/{record['puzzles_found']}"}
-                if train_cfg.method == "mfs" else {}))
-            if run_dir:
-                _append_metrics(run_dir / "metrics.jsonl", record)
-            if store and (epoch == last_epoch or (train_cfg.checkpoint_every
-                                                  and epoch % train_cfg.checkpoint_every == 0)):
+            _report_epoch(bar, record, train_cfg.method, run_dir)
+            if store and _checkpoint_due(train_cfg, epoch, last_epoch):
                 store.save(epoch, carry, {**meta, "epoch": epoch, "history": history})
     finally:
         bar.close()
-        if solver:
-            solver.close()
+        explorer.close()
         if store:
             store.close()
     if eval_metrics is None:  # resumed at the end: evaluate the restored policy again
         eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
-    summary = {**results(train_cfg, sim_cfg, history, eval_metrics, naive), "costs": costs,
+    return _summary(train_cfg, sim_cfg, trainer, history, eval_metrics, naive, costs, carry,
+                    run_dir), carry
+
+
+def _check_trainer(trainer: Trainer, mfs_cfg: MFSConfig) -> None:
+    """A trainer passed in must have been made with this run's MFS settings."""
+    if trainer.mfs is not None and trainer.mfs.mfs_cfg != mfs_cfg:
+        raise ValueError(f"mfs_cfg={mfs_cfg} differs from the trainer's {trainer.mfs.mfs_cfg}")
+
+
+def _restore_or_init(trainer: Trainer, train_cfg: TrainConfig, store, meta: dict,
+                     resume: bool) -> tuple[TrainCarry, list[dict], int, Tally]:
+    """A fresh carry, or with resume the latest checkpoint's, refused when it was made with
+    other settings -> carry, history (the epochs' records), epochs done, tally."""
+    carry = trainer.init(seed_keys(train_cfg))
+    if not (resume and store.latest() is not None):
+        return carry, [], 0, Tally.zeros(train_cfg.seeds)
+    carry, saved = store.restore(carry)
+    if _resume_settings(saved["config"]) != _resume_settings(meta["config"]):
+        raise ConfigError("", "resume", True, f"where the run directory's run has this "
+                          f"configuration; the run in {store.run_dir} was made with another "
+                          f"configuration: {saved['config']} (this one: {meta['config']})")
+    history = saved["history"]
+    tally = Tally.from_record(history[-1]) if history else Tally.zeros(train_cfg.seeds)
+    return carry, history, saved["epoch"], tally
+
+
+def _run_epoch(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
+               sac_cfg: SACConfig, carry: TrainCarry, epoch: int, tally: Tally, costs: dict,
+               clock: Callable, bar):
+    """Epoch `epoch` (counted from 1): its eval_every cycles, then the evaluation -> carry,
+    tally, EvalMetrics, the epoch's metrics.jsonl record (clock() -> its wall time)."""
+    cycle_records, update_records = [], []
+    for cycle in range((epoch - 1) * train_cfg.eval_every, epoch * train_cfg.eval_every):
+        carry, tally, cycle_metrics, update_metrics = _run_cycle(
+            trainer, explorer, train_cfg, sac_cfg, carry, cycle, tally)
+        cycle_records.append(cycle_metrics)
+        if update_metrics is not None:
+            update_records.append(update_metrics)
+        bar.update(1)
+    eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
+    record = _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_records,
+                           update_records, clock(), cost_record(tally, costs))
+    return carry, tally, eval_metrics, record
+
+
+def _run_cycle(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
+               sac_cfg: SACConfig, carry: TrainCarry, cycle: int, tally: Tally):
+    """Training cycle `cycle`: the method explores, the trajectory is checked and stored, and
+    once the warm-up is done the SAC updates run -> carry, tally, CycleMetrics, UpdateMetrics
+    (None without updates)."""
+    first_step = cycle * train_cfg.steps_per_cycle
+    uniform = jnp.asarray(first_step < sac_cfg.warmup_steps)
+    carry, trajectory, tally = explorer.run_cycle(carry, cycle, uniform, tally)
+    raise_if_nonfinite_actions(trajectory, cycle)
+    cycle_metrics = trainer.cycle_metrics(trajectory)
+    carry = trainer.store_chunk(carry, trajectory)
+    update_metrics = None
+    warm = first_step + train_cfg.steps_per_cycle >= sac_cfg.warmup_steps
+    if warm and train_cfg.updates_per_cycle > 0:
+        carry, update_metrics = trainer.update_k(carry)
+        raise_if_nonfinite_updates(update_metrics, cycle)
+    return carry, tally, cycle_metrics, update_metrics
+
+
+def _report_epoch(bar, record: dict, method: str, run_dir: Path | None) -> None:
+    """The epoch's score (and mfs's solved puzzles) on the progress bar, its record appended
+    to metrics.jsonl."""
+    bar.set_postfix(score=f"{record['score_mean']:.1f}", **(
+        {"solved": f"{record['puzzles_solved']}/{record['puzzles_found']}"}
+        if method == "mfs" else {}))
+    if run_dir:
+        _append_metrics(run_dir / "metrics.jsonl", record)
+
+
+def _checkpoint_due(train_cfg: TrainConfig, epoch: int, last_epoch: int) -> bool:
+    """Every checkpoint_every epochs, and at this call's last epoch."""
+    return epoch == last_epoch or bool(train_cfg.checkpoint_every
+                                       and epoch % train_cfg.checkpoint_every == 0)
+
+
+def _summary(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, trainer: Trainer,
+             history: list[dict], final: EvalMetrics, naive: EvalMetrics, costs: dict,
+             carry: TrainCarry, run_dir: Path | None) -> dict:
+    """results.json's content; with run_dir the final actors are saved there too."""
+    summary = {**results(train_cfg, sim_cfg, history, final, naive), "costs": costs,
                "mesh": dict(trainer.mesh.shape)}
     if run_dir:
-        summary["actor"] = _save_actors(run_dir, train_cfg, carry, eval_metrics)
-    return summary, carry
-
-
-def _save_actors(run_dir: Path, train_cfg: TrainConfig, carry: TrainCarry,
-                 final: EvalMetrics) -> dict:
-    """Each seed's final actor parameters, and the best seed's as actor.msgpack (flax msgpack)."""
-    from flax import serialization
-    score = np.asarray(final.score).mean(axis=1)  # (S,)
-    params = jax.device_get(carry.agent.actor_params)
-    one = lambda i: serialization.to_bytes(jax.tree.map(lambda x: x[i], params))
-    for i in range(train_cfg.seeds):
-        Path(run_dir, f"actor_seed{train_cfg.seed + i}.msgpack").write_bytes(one(i))
-    best = int(np.argmax(score))
-    Path(run_dir, "actor.msgpack").write_bytes(one(best))
-    return {"path": str(Path(run_dir, "actor.msgpack")), "seed": train_cfg.seed + best,
-            "final_score": float(score[best])}
+        score = np.asarray(final.score).mean(axis=1)  # (S,)
+        summary["actor"] = save_actors(run_dir, train_cfg.seed, carry.agent.actor_params, score)
+    return summary
 
 
 def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],
@@ -553,7 +558,7 @@ def _config_record(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACC
     return json.loads(json.dumps(record))  # as it reads back from a checkpoint
 
 
-def _dynamics(config: dict) -> dict:
+def _resume_settings(config: dict) -> dict:
     """The settings a resumed run must share (how long and how often to save may change, but
     not the cycles with a search gate, which fades over them)."""
     gated = config.get("mfs", {}).get("search_decay", 0) > 0
@@ -571,6 +576,7 @@ class CheckpointStore:
     def __init__(self, run_dir: Path, keep: int):
         import orbax.checkpoint as ocp
         self._ocp = ocp
+        self.run_dir = Path(run_dir)
         self._manager = ocp.CheckpointManager(
             Path(run_dir, "checkpoints").absolute(),
             options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))

@@ -2,8 +2,9 @@
 
 A config checks its fields in `__post_init__` with `require`; a bad value raises
 `ConfigError`, a ValueError whose message names the owner, the field, the value and what is
-allowed, e.g. `SimConfig.n_laser=-1 is invalid: allowed >= 0`. The runner prints that message
-as one line and exits with status 2, before anything compiles.
+allowed, e.g. `SimConfig.n_laser=-1 is invalid: allowed >= 0`. Settings valid alone but not
+together (`mfsjax.train.check_compatible`) raise it too. The runner prints that message as
+one line and exits with status 2, before anything compiles.
 """
 
 from __future__ import annotations
@@ -14,13 +15,17 @@ import math
 class ConfigError(ValueError):
     """A config field holds a value it does not allow."""
 
-    def __init__(self, owner: str, field: str, value, allowed: str):
+    def __init__(self, owner: str, field: str, value, allowed: str, context: str = ""):
+        """owner: the config class (or node) holding field, "" for a top-level setting;
+        context: what makes the value invalid when it is valid alone (" for method='mfs'")."""
         self.owner, self.field, self.value, self.allowed = owner, field, value, allowed
-        super().__init__(f"{owner}.{field}={value!r} is invalid: allowed {allowed}")
+        self.context = context
+        name = f"{owner}.{field}" if owner else field
+        super().__init__(f"{name}={value!r} is invalid{context}: allowed {allowed}")
 
     def within(self, owner: str) -> "ConfigError":
         """The same error reported under another owner (a nested config's parent field)."""
-        return ConfigError(owner, self.field, self.value, self.allowed)
+        return ConfigError(owner, self.field, self.value, self.allowed, self.context)
 
 
 def require(ok: bool, owner: str, field: str, value, allowed: str) -> None:

@@ -16,12 +16,14 @@ from hydra import compose, initialize
 from experiments import train as experiments_train
 from experiments.conf import register
 from mfsjax import mfs, sim
+from mfsjax.actors import load_expert
 from mfsjax.env import EnvState, NavigationEnv
-from mfsjax.mfs import MFSConfig, Solver, Tally, make_mfs, run_cycle
+from mfsjax.mfs import MFSConfig, Solver, make_mfs, run_cycle
 from mfsjax.puzzle import Puzzle, extract_puzzles, solve
+from mfsjax.rollout import TrainCarry, explore_policy
 from mfsjax.sac import SACConfig, buffer_init, make_sac
-from mfsjax.train import (EVAL_SEED, TrainCarry, TrainConfig, explore_policy, make_trainer,
-                          train)
+from mfsjax.tally import Tally
+from mfsjax.train import EVAL_SEED, TrainConfig, make_trainer, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
@@ -146,7 +148,7 @@ def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
     results, carry, decisions, _ = reference
     stored = TRAIN.cycles * TRAIN.num_envs * SIM.max_steps
     hf, lf, found, solved = (np.zeros(TRAIN.seeds, int) for _ in range(4))
-    search = MFS_CFG.search()
+    search = MFS_CFG.search
     for paused, puzzle, answer in decisions:
         rewound = np.asarray(answer.rewind)
         hf += ((puzzle.t - puzzle.t_start + 1) * rewound).sum(axis=1)
@@ -239,7 +241,7 @@ def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference,
     assert sorted(p.name for p in run_dir.glob("actor_seed*.msgpack")) == [
         "actor_seed0.msgpack", "actor_seed1.msgpack"]
     cfg = MFS_CFG.replace(expert_path=str(path))
-    expert_params = mfs.load_expert(str(path), trainer.sac.networks.actor_init(
+    expert_params = load_expert(str(path), trainer.sac.networks.actor_init(
         jax.random.PRNGKey(1)))
     best = results["actor"]["seed"] - TRAIN.seed
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b)[best]),
@@ -274,7 +276,7 @@ def test_expert_without_a_compatible_saved_policy_fails_naming_the_field(tmp_pat
     template = make_sac(SAC_CFG, 2 + SIM.obs_laser_dim).networks.actor_init(
         jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match=r"expert_path=.*another network.*\(4, 2\)"):
-        mfs.load_expert(str(path), template)
+        load_expert(str(path), template)
 
 
 @pytest.mark.parametrize("make, message", [

@@ -13,10 +13,12 @@ from hydra import compose, initialize
 from experiments.conf import MFS_PRESETS, register, to_dataclass
 from mfsjax import mfs, sim
 from mfsjax.env import EnvState, NavigationEnv
-from mfsjax.mfs import MFSConfig, Solver, Tally, make_mfs, run_cycle
+from mfsjax.mfs import MFSConfig, Solver, make_mfs, run_cycle
 from mfsjax.puzzle import SearchConfig, solve
+from mfsjax.rollout import TrainCarry
 from mfsjax.sac import SACConfig, buffer_init
-from mfsjax.train import TrainCarry, TrainConfig, make_trainer, seed_keys, train
+from mfsjax.tally import Tally
+from mfsjax.train import TrainConfig, make_trainer, seed_keys, train
 from tests.test_mfs import HF, PLANT, T_PLANT, NoAgent, naive_hf_run, to_first_target
 
 SIM2 = sim.SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20,

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from mfsjax import sim
-from mfsjax.puzzle import (advance, detect, extract_puzzles, following, init_history, init_plans,
-                           install_plans, mixed_action, record, solve)
+from mfsjax.puzzle import (detect, extract_puzzles, following, init_history, init_plans,
+                           install_plans, mixed_action, record, solve, step_plans)
 from mfsjax.puzzle.detector import LINK_TOLERANCE
 from mfsjax.sim import SimConfig
 
@@ -139,7 +139,7 @@ def test_mixer_hands_back_on_arrival_and_at_the_end_of_the_plan():
         np.testing.assert_allclose(action[1, 2], plan[t, 1] if t < 3 else -1.0)
         np.testing.assert_allclose(action[0], -1.0)
         np.testing.assert_allclose(action[1, 1], -1.0)
-        plans = jax.jit(advance)(plans, arrived.at[1, 0].set(t == 0))
+        plans = jax.jit(step_plans)(plans, arrived.at[1, 0].set(t == 0))
     vmapped, _ = jax.vmap(mixed_action)(install_plans(plans, [(0, (1,), plan[:, :1])]), policy)
     np.testing.assert_allclose(vmapped[0, 1], plan[0, 0])
 
@@ -163,7 +163,7 @@ def mixed_rollout(state, plans, cfg, steps):
         state, plans = carry
         action, _ = mixed_action(plans, sim.naive_policy(state, cfg))
         state, info = sim.step(state, action, cfg)
-        return (state, advance(plans, info.arrived)), info
+        return (state, step_plans(plans, info.arrived)), info
     (_, plans), infos = jax.lax.scan(body, (state, plans), None, length=steps)
     return plans, infos
 

@@ -2,7 +2,7 @@
 while its plan runs and it has not arrived, every other vehicle the trained policy's.
 
 `PlanBuffer` holds each environment's plans on the device with a fixed horizon; `mixed_action`
-and `advance` take any leading batch axes and are jit/vmap-able; `install_plans` writes new
+and `step_plans` take any leading batch axes and are jit/vmap-able; `install_plans` writes new
 plans from the host. The mixed policy is for exploration only; evaluation uses the policy.
 """
 
@@ -55,7 +55,7 @@ def mixed_action(plans: PlanBuffer, policy_action) -> tuple[jax.Array, jax.Array
     return jnp.where(use[..., None], planned, policy_action), use
 
 
-def advance(plans: PlanBuffer, arrived, crashed=None) -> PlanBuffer:
+def step_plans(plans: PlanBuffer, arrived, crashed=None) -> PlanBuffer:
     """After a step: plans move on one step; a vehicle that arrived (or crashed, when given)
     hands back to the policy, as does one whose plan has ended."""
     step = plans.step + plans.active

@@ -155,7 +155,7 @@ def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Pla
     plans: list[Plan | None] = [None] * len(puzzles)
     searches, pending = {}, {}  # index -> its search; index -> its expansion request
 
-    def advance(index, expansion):
+    def resume_search(index, expansion):
         try:
             pending[index] = searches[index].send(expansion)
         except StopIteration as stop:
@@ -164,13 +164,13 @@ def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Pla
 
     for index, (pose, target, obstacles) in enumerate(puzzles):
         searches[index] = _search(pose, target, search, obstacles)
-        advance(index, None)
+        resume_search(index, None)
     while pending:
         requests = list(pending.items())
         expansions = expand_many([request for _, request in requests], cfg, search.t_multi,
                                  search.margin, search.n_actions)
         for (index, _), expansion in zip(requests, expansions):
-            advance(index, expansion)
+            resume_search(index, expansion)
     return plans
 
 

@@ -1,0 +1,117 @@
+"""What the trainer and every method's exploration share: the run's state (`TrainCarry`), what
+a rollout saw (`Trajectory`), the acting policy's parameters (`ExploreParams`), the interface
+each method's exploration implements for the training loop (`Explorer`), and the plain
+rollout of a policy that method sac explores with and the evaluation runs.
+
+The acting policy is any `policy(params, obs, env_state, key) -> action`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mfsjax import sim
+from mfsjax.env import EnvState, NavigationEnv
+from mfsjax.sac import SAC, AgentState, ReplayBuffer, Transition
+
+Array = Any
+
+
+@struct.dataclass
+class TrainCarry:
+    """Everything one seed's run carries; vmapped runs add a leading (seeds,) axis."""
+
+    agent: AgentState  # SAC parameters, targets, temperature, optimisers, update count
+    buffer: ReplayBuffer  # (capacity, ...) per-vehicle transitions
+    env_state: EnvState  # (E, ...) the environments
+    obs: Array  # (E, n, obs_dim) their current observations
+    key: Array  # (2,) uint32 the run's PRNG key
+    env_steps: Array  # () int32 steps stored per environment (sac: every HF step taken)
+    explore: Any = None  # methods mfs and expert: the MFS rollout's state (mfsjax.mfs.MFSState)
+
+
+class Trajectory(NamedTuple):
+    """What a rollout of T steps in E environments saw (leading (T, E) axes): a cycle's
+    transitions to store, or an evaluation's episodes."""
+
+    transitions: Transition  # (T, E, n, ...) per-vehicle transitions, next_obs before a reset
+    sim: sim.SimState  # (T, E, ...) the simulator state each step started from
+    t: Array  # (T, E) the episode step each step started from
+    crashed: Array  # (T, E, n) bool
+    arrived: Array  # (T, E, n) bool
+    shaping: Array  # (T, E, n) the progress part of the reward
+    truncated: Array  # (T, E) bool: the episode ended at this step (the env was then reset)
+    finite: Array  # () bool: every action was finite
+
+
+class ExploreParams(NamedTuple):
+    actor: Any  # actor parameters
+    uniform: Array  # () bool: warm-up, act uniformly at random
+
+
+class Explorer(NamedTuple):
+    """A method's exploration as the training loop uses it (sac, mfs and expert each build
+    one): init() before a run's first cycle (the expert loads its actor), run_cycle(carry,
+    cycle, uniform, tally) -> (carry, Trajectory (S, T, E, ...), tally) rolls out training
+    cycle `cycle` (uniform: () bool, the warm-up's random actions; tally: a
+    `mfsjax.tally.Tally` the cycle's counts are added to), close() after the last cycle
+    (a search pool's processes end)."""
+
+    init: Callable[[], None]
+    run_cycle: Callable
+    close: Callable[[], None]
+
+
+def sac_explorer(rollout_cycle: Callable, hf_per_cycle: int) -> Explorer:
+    """Method sac: rollout_cycle(carry, uniform) -> (carry, Trajectory) is the whole cycle,
+    hf_per_cycle HF samples (steps per cycle x environments) each."""
+    def run_cycle(carry, cycle, uniform, tally):
+        carry, trajectory = rollout_cycle(carry, uniform)
+        return carry, trajectory, tally.add(hf_samples=hf_per_cycle)
+    return Explorer(init=lambda: None, run_cycle=run_cycle, close=lambda: None)
+
+
+def explore_policy(sac: SAC) -> Callable:
+    """The SAC acting policy: a tanh-Gaussian sample, or uniform actions during warm-up."""
+    def policy(params: ExploreParams, obs, env_state, key):
+        k_uniform, k_actor = jax.random.split(key)
+        uniform = jax.random.uniform(k_uniform, obs.shape[:-1] + (2,), minval=-1.0, maxval=1.0)
+        return jnp.where(params.uniform, uniform, sac.act(params.actor, obs, k_actor))
+    return policy
+
+
+def make_policy_rollout(env: NavigationEnv, policy: Callable, steps: int) -> Callable:
+    """rollout(policy_params, env_state (E), obs (E, n, o), key) -> (env_state, obs), Trajectory.
+
+    Environments whose episode is truncated are reset after storing the transition, whose
+    next_obs stays the observation at the time limit (bootstrapped through, not terminal).
+    """
+    def rollout(params, env_state: EnvState, obs, key):
+        num_envs = obs.shape[0]
+
+        def body(carry, step_key):
+            env_state, obs = carry
+            k_act, k_step, k_reset = jax.random.split(step_key, 3)
+            action = policy(params, obs, env_state, k_act)
+            next_obs, next_state, reward, terminated, truncated, info = jax.vmap(env.step)(
+                jax.random.split(k_step, num_envs), env_state, action)
+            reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+            pick = lambda fresh, old: jnp.where(
+                truncated.reshape(truncated.shape + (1,) * (old.ndim - 1)), fresh, old)
+            carry = (jax.tree.map(pick, reset_state, next_state), pick(reset_obs, next_obs))
+            record = Trajectory(
+                transitions=Transition(obs=obs, action=action, reward=reward, next_obs=next_obs,
+                                       terminated=terminated),
+                sim=env_state.sim, t=env_state.t, crashed=info["crashed"],
+                arrived=info["arrived"], shaping=info["shaping"], truncated=truncated,
+                finite=jnp.all(jnp.isfinite(action)))
+            return carry, record
+
+        (env_state, obs), trajectory = jax.lax.scan(body, (env_state, obs),
+                                                    jax.random.split(key, steps))
+        return (env_state, obs), trajectory._replace(finite=jnp.all(trajectory.finite))
+    return rollout
