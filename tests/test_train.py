@@ -17,7 +17,7 @@ from experiments import train as experiments_train
 from experiments.conf import register
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
-from mfsjax.train import TrainConfig, make_trainer, train
+from mfsjax.train import TrainConfig, make_trainer, seed_keys, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20)
@@ -68,6 +68,54 @@ def test_outputs_shapes_and_counts(reference):
     assert int(carry.buffer.size[0]) == TRAIN.cycles * 20 * 2 * SIM.n_vehicles
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()) == \
         ["3"]  # keep_checkpoints=1
+
+
+def ks_uniform(x) -> float:
+    """The Kolmogorov-Smirnov statistic of samples x against the uniform law on [-1, 1]."""
+    x = np.sort(np.asarray(x, float).ravel())
+    cdf, n = (x + 1) / 2, len(x)
+    return float(max((np.arange(1, n + 1) / n - cdf).max(), (cdf - np.arange(n) / n).max()))
+
+
+def test_warm_up_acts_uniformly_on_the_action_square(trainer, reference):
+    """The first cycle (warmup_steps = steps_per_cycle) stores uniform actions on [-1, 1]^2:
+    each coordinate passes a KS test at the 0.1% level and its moments sit within 4 standard
+    errors of the uniform's (mean 0, E[a^2] = 1/3), the coordinates uncorrelated; the stored
+    rows are the warm-up rollout from the run's first carry."""
+    _, carry, _ = reference
+    rows = TRAIN.steps_per_cycle * TRAIN.num_envs * SIM.n_vehicles  # the first cycle's
+    warm = np.asarray(carry.buffer.data.action)[:, :rows]  # (S, rows, 2)
+    n = warm.shape[0] * warm.shape[1]
+    assert np.abs(warm).max() <= 1
+    for k in range(2):
+        a = warm[..., k].ravel()
+        assert ks_uniform(a) < 1.949 / np.sqrt(n), k  # Kolmogorov's 0.1% critical value
+        assert abs(a.mean()) < 4 * np.sqrt(1 / 3 / n)
+        assert abs((a ** 2).mean() - 1 / 3) < 4 * np.sqrt((1 / 5 - 1 / 9) / n)
+    corr = np.corrcoef(warm[..., 0].ravel(), warm[..., 1].ravel())[0, 1]
+    assert abs(corr) < 4 / np.sqrt(n)
+    assert ks_uniform(0.5 * warm) > 1.949 / np.sqrt(n)  # the test tells a narrower law apart
+    first, chunk = trainer.rollout_chunk(trainer.init(seed_keys(TRAIN)), jnp.asarray(True))
+    np.testing.assert_array_equal(
+        np.asarray(chunk.transitions.action).reshape(warm.shape), warm)
+
+
+def test_warm_up_actions_ignore_the_actor(trainer):
+    """Two different actors, the same carry otherwise: identical actions during warm-up,
+    different ones after it."""
+    other = trainer.init(seed_keys(TRAIN.replace(seed=9))).agent.actor_params
+    with_other = lambda carry: carry.replace(agent=carry.agent.replace(  # a copy: donated
+        actor_params=jax.tree.map(jnp.copy, other)))
+    assert not all(jax.tree.leaves(jax.tree.map(
+        np.array_equal, other, trainer.init(seed_keys(TRAIN)).agent.actor_params)))
+    actions = {}
+    for uniform in (True, False):
+        for name, carry in (("own", trainer.init(seed_keys(TRAIN))),
+                            ("other", with_other(trainer.init(seed_keys(TRAIN))))):
+            _, chunk = trainer.rollout_chunk(carry, jnp.asarray(uniform))
+            actions[uniform, name] = np.asarray(chunk.transitions.action)
+    np.testing.assert_array_equal(actions[True, "own"], actions[True, "other"])
+    assert not np.allclose(actions[False, "own"], actions[False, "other"])
 
 
 def test_the_same_seed_gives_the_same_run(trainer, reference):
