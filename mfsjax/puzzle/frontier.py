@@ -21,7 +21,7 @@ import functools
 
 import numpy as np
 
-from mfsjax.puzzle.actions import ACTIONS, INVERSE, combined_order, preference_queues
+from mfsjax.puzzle.actions import ACTIONS, INVERSE, _prior, _queue_table, combined_order
 from mfsjax.puzzle.lf import arc_table
 from mfsjax.sim import dynamics
 from mfsjax.sim.config import SimConfig
@@ -66,6 +66,12 @@ def _pairs(n_max: int):
     return first, second, count
 
 
+def _queues(x, y, cfg: SimConfig, n_actions: int) -> np.ndarray:
+    """`preference_queues` from the targets' (x ahead, y left) in the vehicles' frames."""
+    speed, steer = _prior(x, y, cfg)
+    return _queue_table(n_actions)[speed + 1, steer + 1, np.where(y >= 0, 2, 0)]
+
+
 def _segments(counts):
     """(segment of each item, item's index within it, start of each segment) for counts."""
     start = np.cumsum(counts) - counts
@@ -74,19 +80,21 @@ def _segments(counts):
 
 
 class _Table:
-    """Named arrays that share a first axis and grow by doubling."""
+    """Named arrays that share a first axis and grow by doubling; new rows hold each
+    column's fill value (name=(shape, dtype[, fill]), fill 0 unless given)."""
 
     def __init__(self, capacity: int, **columns):
         self.size, self.capacity = 0, capacity
-        self.columns = {name: np.zeros((capacity,) + shape, dtype)
-                        for name, (shape, dtype) in columns.items()}
+        self.fill = {name: spec[2] if len(spec) > 2 else 0 for name, spec in columns.items()}
+        self.columns = {name: np.full((capacity,) + spec[0], self.fill[name], spec[1])
+                        for name, spec in columns.items()}
         self.__dict__.update(self.columns)
 
     def add(self, count: int) -> np.ndarray:
         if self.size + count > self.capacity:
             self.capacity = max(2 * self.capacity, self.size + count)
             for name, old in self.columns.items():
-                new = np.zeros((self.capacity,) + old.shape[1:], old.dtype)
+                new = np.full((self.capacity,) + old.shape[1:], self.fill[name], old.dtype)
                 new[:self.size] = old[:self.size]
                 self.columns[name] = new
             self.__dict__.update(self.columns)
@@ -138,7 +146,8 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
     nodes = _Table(4 * count, pose=((width, 3), np.float64), active=((width,), bool),
                    action=((width,), np.int64), depth=((), np.int64), owner=((), np.int64),
                    expanded=((), bool), k=((), np.int64), row=((), np.int64),
-                   cursor=((), np.int64), undo=((), np.int64), crash=((length,), bool))
+                   cursor=((), np.int64), undo=((), np.int64, -1),
+                   crash=((length,), bool))  # a new node: not expanded, cursor 0, no undo
     rows = _Table(8 * count, vehicle=((), np.int64), queue=((actions,), np.int64),
                   end=((actions, 3), np.float64), arrived=((actions,), bool))
     roots = nodes.add(count)
@@ -159,81 +168,76 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
         visited = [{state_key(nodes.pose[b, :n], nodes.active[b, :n], search.visited_grid)}
                    for b, n in enumerate(sizes.tolist())]
     columns = np.arange(length)
+    sub_steps = np.arange(steps)
+    beyond = columns >= counts[:, None]  # (width + 1, L): past the last combined action
+    pair_valid = np.arange(first.shape[1]) < pair_counts[:, None]
+    obstacle_reach = (travel + np.sqrt(threshold)) ** 2
 
     def expand(ids):
         """Fill the expansion of nodes `ids` (their active vehicles' rows, crash flags,
         undo column)."""
-        k = nodes.k[ids] = nodes.active[ids].sum(1)
-        node_r, vehicle = np.nonzero(nodes.active[ids])  # node-major, vehicles ascending
-        _, slot, row_start = _segments(k)
-        start = nodes.pose[ids[node_r], vehicle]  # (V, 3)
-        puzzle = nodes.owner[ids[node_r]]
-        queue = preference_queues(start, target[puzzle, vehicle], cfg, actions)  # (V, A)
+        active = nodes.active[ids]
+        k = active.sum(1)
+        node_r, vehicle = np.nonzero(active)  # node-major, vehicles ascending
+        row_start = np.cumsum(k) - k
+        slot = np.arange(len(vehicle)) - row_start[node_r]
+        parent = ids[node_r]
+        start = nodes.pose[parent, vehicle]  # (V, 3)
+        aim = target[nodes.owner[parent], vehicle]  # (V, 2)
+        c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
+        dx, dy = aim[:, 0] - start[:, 0], aim[:, 1] - start[:, 1]
+        queue = _queues(dx * c + dy * s, dy * c - dx * s, cfg, actions)  # `preference_queues`
         ahead, side, turned = arcs[:, queue]  # (V, A, S) each
-        start = start[:, None, None, :]
-        c, s = np.cos(start[..., 2]), np.sin(start[..., 2])
-        x = start[..., 0] + ahead * c - side * s
-        y = start[..., 1] + ahead * s + side * c
-        aim = target[puzzle, vehicle][:, None, None, :]
-        near_aim = (aim[..., 0] - x) ** 2 + (aim[..., 1] - y) ** 2 < reach
+        c, s = c[:, None, None], s[:, None, None]
+        x = start[:, 0, None, None] + ahead * c - side * s
+        y = start[:, 1, None, None] + ahead * s + side * c
+        near_aim = (aim[:, 0, None, None] - x) ** 2 + (aim[:, 1, None, None] - y) ** 2 < reach
         arrived = near_aim.any(-1)
-        last = np.where(arrived, near_aim.argmax(-1), steps - 1)[..., None]
-        presence = np.arange(steps) <= last
+        last = np.where(arrived, near_aim.argmax(-1), steps - 1)  # (V, A) sub-step it stops at
+        presence = sub_steps <= last[..., None]
         wall = np.zeros(queue.shape, dtype=bool)
         if cfg.walls:
             wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
         if obstacles.shape[1]:
-            fixed = obstacles[puzzle]  # (V, M, 2)
-            gap = np.hypot(fixed[..., 0] - start[:, 0, 0, None, 0],
-                           fixed[..., 1] - start[:, 0, 0, None, 1])
-            close = np.flatnonzero((gap < travel + np.sqrt(threshold)).any(1))
+            fixed = obstacles[nodes.owner[parent]]  # (V, M, 2)
+            gap = ((fixed - start[:, None, :2]) ** 2).sum(-1)
+            close = np.flatnonzero((gap < obstacle_reach).any(1))
             if close.size:
                 fixed = fixed[close][:, None, None]  # (C, 1, 1, M, 2)
-                xc, yc = x[close][..., None], y[close][..., None]
-                near = ((xc - fixed[..., 0]) ** 2 + (yc - fixed[..., 1]) ** 2
-                        < threshold).any(-1)
+                near = ((x[close][..., None] - fixed[..., 0]) ** 2
+                        + (y[close][..., None] - fixed[..., 1]) ** 2 < threshold).any(-1)
                 wall[close] |= np.any(presence[close] & near, axis=-1)
-        at_last = lambda a: np.take_along_axis(a, last, axis=-1)[..., 0]
-        end = np.stack([at_last(x), at_last(y),
-                        dynamics.wrap_angle(start[..., 0, 2] + at_last(turned))], axis=-1)
+        at = np.arange(last.size) * steps + last.ravel()
+        end = np.stack([x.ravel()[at], y.ravel()[at], dynamics.wrap_angle(
+            start[:, 2, None] + turned.reshape(-1)[at].reshape(last.shape)).ravel()], -1)
 
         # crash flags of the first `length` children: a wall or obstacle, or a pair that meets
-        node_k = k[node_r]
-        chosen = positions[node_k[:, None], columns, slot[:, None]]  # (V, L)
-        crash = np.logical_or.reduceat(np.take_along_axis(wall, chosen, axis=1), row_start)
-        node_p, pair, _ = _segments(pair_counts[k])
-        pk = k[node_p]
-        ri = row_start[node_p] + first[pk, pair]
-        rj = row_start[node_p] + second[pk, pair]
-        gap = np.hypot(*(start[ri, 0, 0, :2] - start[rj, 0, 0, :2]).T)
-        close = np.flatnonzero(gap < 2 * travel + np.sqrt(threshold))
-        if close.size:  # pairs in reach of each other, node by node
-            node_p, ri, rj = node_p[close], ri[close], rj[close]
+        chosen = positions[k[node_r][:, None], columns, slot[:, None]]  # (V, L)
+        crash = np.logical_or.reduceat(np.take_along_axis(wall, chosen, 1), row_start) | beyond[k]
+        if width > 1 and k.max() > 1:
+            node_p, pair = np.nonzero(pair_valid[k])  # node-major
+            ri = row_start[node_p] + first[k[node_p], pair]
+            rj = ri + (second - first)[k[node_p], pair]
             dx = x[ri][:, :, None] - x[rj][:, None, :]  # (P, A, A, S)
             dy = y[ri][:, :, None] - y[rj][:, None, :]
             both = presence[ri][:, :, None] & presence[rj][:, None, :]
             meets = np.any((dx * dx + dy * dy < threshold) & both, axis=-1)  # (P, A, A)
-            hits = meets[np.arange(len(node_p))[:, None], chosen[ri], chosen[rj]]  # (P, L)
+            hits = meets[np.arange(len(ri))[:, None], chosen[ri], chosen[rj]]  # (P, L)
             starts = np.flatnonzero(np.r_[True, node_p[1:] != node_p[:-1]])
             crash[node_p[starts]] |= np.logical_or.reduceat(hits, starts)
-        crash |= columns >= counts[k][:, None]  # past the last combined action
-        nodes.crash[ids] = crash
-
-        undo = np.full(len(ids), -1)
+        nodes.k[ids], nodes.crash[ids], nodes.expanded[ids] = k, crash, True
         if search.drop_undo:
-            inverse = np.asarray(INVERSE)[nodes.action[ids[node_r], vehicle]]
+            inverse = np.asarray(INVERSE)[nodes.action[parent, vehicle]]
             match = queue == inverse[:, None]
             found = np.logical_and.reduceat(match.any(1), row_start)
             code = np.add.reduceat(match.argmax(1) * actions ** slot, row_start)
             code = np.where(found, code, 0)
-            undo = np.where(found & (nodes.depth[ids] > 0), rank[rank_start[k] + code], -1)
-        nodes.undo[ids] = undo
-        nodes.cursor[ids] = 0
-        nodes.expanded[ids] = True
+            nodes.undo[ids] = np.where(found & (nodes.depth[ids] > 0),
+                                       rank[rank_start[k] + code], -1)
         new = rows.add(len(vehicle))
         nodes.row[ids] = new[row_start]
         rows.vehicle[new], rows.queue[new], rows.end[new], rows.arrived[new] = (
-            vehicle, queue, end, arrived)
+            vehicle, queue, end.reshape(queue.shape + (3,)), arrived)
 
     def push(run, ids, column):
         """Take child `column` of nodes `ids`, the tops of searches `run`."""
@@ -258,7 +262,7 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
         new = nodes.add(len(run))
         depth = nodes.depth[ids] + 1
         nodes.pose[new], nodes.active[new], nodes.action[new] = pose, active, action
-        nodes.depth[new], nodes.owner[new], nodes.expanded[new] = depth, run, False
+        nodes.depth[new], nodes.owner[new] = depth, run
         top[run] += 1
         stack[run, top[run]] = new
         deepest[run] = np.maximum(deepest[run], depth)
