@@ -86,7 +86,7 @@ class _Table:
     def __init__(self, capacity: int, **columns):
         self.size, self.capacity = 0, capacity
         self.fill = {name: spec[2] if len(spec) > 2 else 0 for name, spec in columns.items()}
-        self.columns = {name: np.full((capacity,) + spec[0], self.fill[name], spec[1])
+        self.columns = {name: self._new((capacity,) + spec[0], name, spec[1])
                         for name, spec in columns.items()}
         self.__dict__.update(self.columns)
 
@@ -94,13 +94,17 @@ class _Table:
         if self.size + count > self.capacity:
             self.capacity = max(2 * self.capacity, self.size + count)
             for name, old in self.columns.items():
-                new = np.full((self.capacity,) + old.shape[1:], self.fill[name], old.dtype)
+                new = self._new((self.capacity,) + old.shape[1:], name, old.dtype)
                 new[:self.size] = old[:self.size]
                 self.columns[name] = new
             self.__dict__.update(self.columns)
         ids = np.arange(self.size, self.size + count)
         self.size += count
         return ids
+
+    def _new(self, shape, name, dtype):
+        fill = self.fill[name]  # zeros are allocated lazily, so a generous capacity is free
+        return np.zeros(shape, dtype) if fill == 0 else np.full(shape, fill, dtype)
 
 
 def state_key(pose, active, grid) -> tuple:
@@ -143,12 +147,12 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
         owner_o, slot_o, _ = _segments(fixed_sizes)
         obstacles[owner_o, slot_o] = np.concatenate([p[2] for p in puzzles])
 
-    nodes = _Table(4 * count, pose=((width, 3), np.float64), active=((width,), bool),
+    nodes = _Table(16 * count, pose=((width, 3), np.float64), active=((width,), bool),
                    action=((width,), np.int64), depth=((), np.int64), owner=((), np.int64),
                    expanded=((), bool), k=((), np.int64), row=((), np.int64),
                    cursor=((), np.int64), undo=((), np.int64, -1),
                    crash=((length,), bool))  # a new node: not expanded, cursor 0, no undo
-    rows = _Table(8 * count, vehicle=((), np.int64), queue=((actions,), np.int64),
+    rows = _Table(32 * count, vehicle=((), np.int64), queue=((actions,), np.int64),
                   end=((actions, 3), np.float64), arrived=((actions,), bool))
     roots = nodes.add(count)
     nodes.pose[owner_v, slot_v] = np.concatenate([p[0] for p in puzzles])
@@ -169,8 +173,10 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
                    for b, n in enumerate(sizes.tolist())]
     columns = np.arange(length)
     sub_steps = np.arange(steps)
+    by_slot = np.ascontiguousarray(positions.transpose(0, 2, 1))  # (width + 1, width, L)
     beyond = columns >= counts[:, None]  # (width + 1, L): past the last combined action
     pair_valid = np.arange(first.shape[1]) < pair_counts[:, None]
+    slot_valid = np.arange(width) < np.arange(width + 1)[:, None]
     obstacle_reach = (travel + np.sqrt(threshold)) ** 2
 
     def expand(ids):
@@ -212,8 +218,9 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
             start[:, 2, None] + turned.reshape(-1)[at].reshape(last.shape)).ravel()], -1)
 
         # crash flags of the first `length` children: a wall or obstacle, or a pair that meets
-        chosen = positions[k[node_r][:, None], columns, slot[:, None]]  # (V, L)
-        crash = np.logical_or.reduceat(np.take_along_axis(wall, chosen, 1), row_start) | beyond[k]
+        chosen = by_slot[k[node_r], slot]  # (V, L) each row's queue position per child
+        crash = np.logical_or.reduceat(wall[np.arange(len(wall))[:, None], chosen],
+                                       row_start) | beyond[k]
         if width > 1 and k.max() > 1:
             node_p, pair = np.nonzero(pair_valid[k])  # node-major
             ri = row_start[node_p] + first[k[node_p], pair]
@@ -223,8 +230,9 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
             both = presence[ri][:, :, None] & presence[rj][:, None, :]
             meets = np.any((dx * dx + dy * dy < threshold) & both, axis=-1)  # (P, A, A)
             hits = meets[np.arange(len(ri))[:, None], chosen[ri], chosen[rj]]  # (P, L)
-            starts = np.flatnonzero(np.r_[True, node_p[1:] != node_p[:-1]])
-            crash[node_p[starts]] |= np.logical_or.reduceat(hits, starts)
+            count_p = pair_counts[k]
+            paired = np.flatnonzero(count_p)
+            crash[paired] |= np.logical_or.reduceat(hits, (np.cumsum(count_p) - count_p)[paired])
         nodes.k[ids], nodes.crash[ids], nodes.expanded[ids] = k, crash, True
         if search.drop_undo:
             inverse = np.asarray(INVERSE)[nodes.action[parent, vehicle]]
@@ -242,8 +250,7 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
     def push(run, ids, column):
         """Take child `column` of nodes `ids`, the tops of searches `run`."""
         k = nodes.k[ids]
-        slots = np.arange(width) < k[:, None]
-        which, slot = np.nonzero(slots)
+        which, slot = np.nonzero(slot_valid[k])
         r = nodes.row[ids][which] + slot
         p = positions[k[which], column[which], slot]
         vehicle = rows.vehicle[r]
