@@ -5,6 +5,7 @@ the generator search it replaced and the one-by-one `solve`, in one run.
     python -m benchmarks.search_bench --save /tmp/p.npz     # ... and keep the puzzles
     python -m benchmarks.search_bench --puzzles /tmp/p.npz  # time saved puzzles
     python -m benchmarks.search_bench --quick               # 400 puzzles, 1 round
+    python -m benchmarks.search_bench --envs 1024 --save /tmp/p1024.npz  # ~7,000 puzzles
 
 Puzzles are every crash of `--cycles` mfs cycles of the paper preset with E environments and
 a fresh actor (`experiments.crash_puzzles.capture`, the puzzles MFS searches while training;
@@ -16,7 +17,9 @@ round so other load on the machine hurts them alike:
 - solve_many: the vectorised frontier (`mfsjax.puzzle.frontier`) over the whole set;
 - generators: `search._solve_generators` over the whole set, the lockstep generator search
   that was solve_many before the frontier (record=True's path now);
-- solve alone: `solve` per puzzle on the first `--alone` puzzles.
+- solve alone: `solve` per puzzle on the first `--alone` puzzles;
+- with the capture's chunk batches (the solve calls of the rollout, ~165 puzzles each at
+  E = 1024): solve_many and the generators per chunk batch, as training calls them.
 
 Reported: the best round's wall and CPU ms per puzzle, puzzles per second, the speed-up of
 solve_many over the others, and whether all three gave the same plans (success, LF steps,
@@ -64,47 +67,75 @@ def load_puzzles(path: Path) -> tuple[list, dict]:
     return puzzles, meta
 
 
-def capture_puzzles(num_envs: int, cycles: int, seed: int) -> list:
-    from experiments.crash_puzzles import capture  # the trainer, only when capturing
-    return [(p.pose, p.target, np.reshape(p.others, (-1, 2)))
-            for p in capture(SimConfig(), "", num_envs, cycles, seed)]
+def capture_puzzles(num_envs: int, cycles: int, seed: int) -> tuple[list, list[int]]:
+    """-> [(pose, target, others)] and the sizes of the batches the rollout's chunks handed
+    to the solver, in order."""
+    from experiments import crash_puzzles  # the trainer, only when capturing
+
+    batches = []
+
+    class Recording(crash_puzzles.RecordingSolver):
+        def solve(self, puzzles):
+            batches.append(len(puzzles))
+            return super().solve(puzzles)
+
+    saved, crash_puzzles.RecordingSolver = crash_puzzles.RecordingSolver, Recording
+    try:
+        records = crash_puzzles.capture(SimConfig(), "", num_envs, cycles, seed)
+    finally:
+        crash_puzzles.RecordingSolver = saved
+    return [(p.pose, p.target, np.reshape(p.others, (-1, 2))) for p in records], batches
 
 
 def _key(plan) -> tuple:
     return plan.success, plan.lf_steps, plan.nodes, plan.depth, plan.actions.tobytes()
 
 
-def measure(puzzles: list, options: dict, frozen: bool, rounds: int, alone: int) -> dict:
+def engines(tasks: list, options: dict, batches: list[int], alone: int) -> dict:
+    """name -> (puzzles timed, run() -> their plans in order)."""
     lf = SimConfig().lf()
-    tasks = [(pose, target, others if frozen else None) for pose, target, others in puzzles]
     search = SearchConfig(t_multi=T_MULTI, t_max=T_MAX, **options)
-    engines = {
-        "solve_many": (len(tasks), lambda: solve_many(tasks, lf, T_MULTI, T_MAX, **options)),
-        "generators": (len(tasks), lambda: _solve_generators(
-            [_parse(i, t) for i, t in enumerate(tasks)], lf, search)),
-        "solve alone": (min(alone, len(tasks)), lambda: [
-            solve(pose, target, lf.replace(n_vehicles=len(pose)), T_MULTI, T_MAX,
-                  obstacles=fixed, **options) for pose, target, fixed in tasks[:alone]]),
-    }
-    wall = {name: [] for name in engines}
-    cpu = {name: [] for name in engines}
+    cuts = np.cumsum([0] + list(batches))
+    chunks = [tasks[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
+    frontier = lambda part: solve_many(part, lf, T_MULTI, T_MAX, **options)
+    generators = lambda part: _solve_generators([_parse(i, t) for i, t in enumerate(part)],
+                                                lf, search)
+    runs = {"solve_many": (len(tasks), lambda: frontier(tasks)),
+            "generators": (len(tasks), lambda: generators(tasks))}
+    if chunks:
+        runs["solve_many per chunk"] = (len(tasks), lambda: [
+            plan for part in chunks for plan in frontier(part)])
+        runs["generators per chunk"] = (len(tasks), lambda: [
+            plan for part in chunks for plan in generators(part)])
+    runs["solve alone"] = (min(alone, len(tasks)), lambda: [
+        solve(pose, target, lf.replace(n_vehicles=len(pose)), T_MULTI, T_MAX, obstacles=fixed,
+              **options) for pose, target, fixed in tasks[:alone]])
+    return runs
+
+
+def measure(puzzles: list, options: dict, frozen: bool, rounds: int, alone: int,
+            batches: list[int]) -> dict:
+    tasks = [(pose, target, others if frozen else None) for pose, target, others in puzzles]
+    runs = engines(tasks, options, batches, alone)
+    wall = {name: [] for name in runs}
+    cpu = {name: [] for name in runs}
     plans = {}
     loads = [os.getloadavg()[0]]
     for _ in range(rounds):
-        for name, (count, run) in engines.items():
+        for name, (count, run) in runs.items():
             started, started_cpu = time.perf_counter(), time.process_time()
             plans[name] = run()
             wall[name].append((time.perf_counter() - started) / count)
             cpu[name].append((time.process_time() - started_cpu) / count)
         loads.append(os.getloadavg()[0])
     reference = [_key(plan) for plan in plans["solve_many"]]
-    same = all([_key(plan) for plan in plans[name]] == reference[:engines[name][0]]
-               for name in engines)
+    same = all([_key(plan) for plan in plans[name]] == reference[:runs[name][0]]
+               for name in runs)
     row = {"options": options, "neighbours": "frozen" if frozen else "absent",
-           "puzzles": len(tasks), "alone_puzzles": engines["solve alone"][0],
+           "puzzles": len(tasks), "alone_puzzles": runs["solve alone"][0],
            "success_rate": float(np.mean([plan.success for plan in plans["solve_many"]])),
            "same_plans": same, "load_average": [min(loads), max(loads)]}
-    for name in engines:
+    for name in runs:
         row[name] = {"ms_per_puzzle": 1e3 * min(wall[name]),
                      "cpu_ms_per_puzzle": 1e3 * min(cpu[name]),
                      "puzzles_per_s": 1 / min(wall[name]),
@@ -113,22 +144,24 @@ def measure(puzzles: list, options: dict, frozen: bool, rounds: int, alone: int)
 
 
 def table(rows: list[dict]) -> str:
-    header = ["options", "neighbours", "puzzles", "success", "solve_many ms", "(cpu)",
-              "puzzles/s", "generators ms", "(cpu)", "solve alone ms", "(cpu)",
-              "vs generators", "vs alone", "same plans", "load"]
+    """ms per puzzle, wall (CPU), of each engine; speed-ups of solve_many over the
+    generators (per chunk where timed so) and over solve alone."""
+    names = [name for name in rows[0] if isinstance(rows[0][name], dict)
+             and "ms_per_puzzle" in rows[0][name]]
+    header = ["options", "neighbours", "puzzles", "success"] + [
+        f"{name} ms" for name in names] + ["vs generators", "vs alone", "same plans", "load"]
     lines = []
     for r in rows:
-        ours, gen, alone = r["solve_many"], r["generators"], r["solve alone"]
         label = next(k for k, v in OPTIONS.items() if v == r["options"])
-        lines.append([label, r["neighbours"], str(r["puzzles"]), f"{r['success_rate']:.1%}",
-                      f"{ours['ms_per_puzzle']:.3f}", f"{ours['cpu_ms_per_puzzle']:.3f}",
-                      f"{ours['puzzles_per_s']:.0f}", f"{gen['ms_per_puzzle']:.3f}",
-                      f"{gen['cpu_ms_per_puzzle']:.3f}", f"{alone['ms_per_puzzle']:.3f}",
-                      f"{alone['cpu_ms_per_puzzle']:.3f}",
-                      f"{gen['ms_per_puzzle'] / ours['ms_per_puzzle']:.1f}x",
-                      f"{alone['ms_per_puzzle'] / ours['ms_per_puzzle']:.1f}x",
-                      "yes" if r["same_plans"] else "NO",
-                      "{:.1f}-{:.1f}".format(*r["load_average"])])
+        cells = [f"{r[n]['ms_per_puzzle']:.3f} ({r[n]['cpu_ms_per_puzzle']:.3f})"
+                 for n in names]
+        ours = "solve_many per chunk" if "solve_many per chunk" in r else "solve_many"
+        theirs = "generators per chunk" if "generators per chunk" in r else "generators"
+        ratio = lambda other: f"{r[other]['ms_per_puzzle'] / r[ours]['ms_per_puzzle']:.1f}x"
+        lines.append([label, r["neighbours"], str(r["puzzles"]), f"{r['success_rate']:.1%}"]
+                     + cells + [ratio(theirs), ratio("solve alone"),
+                                "yes" if r["same_plans"] else "NO",
+                                "{:.1f}-{:.1f}".format(*r["load_average"])])
     return markdown_table(header, lines)
 
 
@@ -161,15 +194,21 @@ def main(argv=None) -> dict:
         puzzles, source = load_puzzles(args.puzzles)
     else:
         started = time.perf_counter()
-        puzzles = capture_puzzles(args.envs, args.cycles, args.seed)
+        puzzles, batches = capture_puzzles(args.envs, args.cycles, args.seed)
         source = {"num_envs": args.envs, "cycles": args.cycles, "seeds": [args.seed],
-                  "capture_s": time.perf_counter() - started}
+                  "batches": batches, "capture_s": time.perf_counter() - started}
         if args.save is not None:
             save_puzzles(args.save, puzzles, source)
-    puzzles = puzzles[:args.limit]
+    batches = list(source.get("batches", []))
+    if args.limit is not None:
+        puzzles = puzzles[:args.limit]
+        cuts = np.cumsum([0] + batches)
+        batches = [int(min(b, args.limit) - a) for a, b in zip(cuts[:-1], cuts[1:])
+                   if a < args.limit]
     sizes = np.bincount([len(p[0]) for p in puzzles]).tolist()
-    print(f"{len(puzzles)} puzzles (vehicles: {sizes}), {source}, load {os.getloadavg()}")
-    rows = [measure(puzzles, options, frozen, args.rounds, args.alone)
+    print(f"{len(puzzles)} puzzles (vehicles: {sizes}) in {len(batches) or 'no'} chunk batches "
+          f"(mean {np.mean(batches or [0]):.0f}), load {os.getloadavg()}")
+    rows = [measure(puzzles, options, frozen, args.rounds, args.alone, batches)
             for options in OPTIONS.values() for frozen in (False, True)]
     print(table(rows))
     result = {"meta": {"commit": _commit(), "cpu_count": os.cpu_count(),
