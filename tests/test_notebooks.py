@@ -1,19 +1,115 @@
-"""Every notebook in notebooks/ runs top to bottom without an error."""
+"""Every notebook in notebooks/ runs top to bottom without an error, and what it computed holds:
+after its last cell, one more cell (run in the notebook's kernel) prints its variables as JSON,
+which the test checks against a second way of knowing (the NumPy twin, a fresh search in this
+process, counts the protocol fixes). Slow: the kernels start JAX and notebook 03 trains."""
 
+import json
 from pathlib import Path
 
 import nbformat
+import numpy as np
 import pytest
 from nbclient import NotebookClient
 
+pytestmark = pytest.mark.slow
+
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 CELL_TIMEOUT_S = 300
+MARK = "NOTEBOOK-VALUES "
+
+# the cell appended to each notebook: it prints what the checks below read
+PROBES = {
+    "01_simulator.ipynb": """
+print(MARK + json.dumps({
+    "obs_shape": list(obs.shape), "n_vehicles": cfg.n_vehicles,
+    "arrivals": int(infos.arrived.sum()), "crashes": int(infos.crashed.sum()),
+    "start_pose": np.asarray(episode_start.pose).tolist(),
+    "start_target": np.asarray(episode_start.target).tolist(),
+    "throughput": results["throughput"]}))
+""",
+    "02_local_puzzle.ipynb": """
+print(MARK + json.dumps({
+    "dep": list(map(int, local.dep)), "t": int(local.t), "t_start": int(local.t_start),
+    "pose": np.asarray(local.pose).tolist(), "target": np.asarray(local.target).tolist(),
+    "success": bool(plan.success), "lf_steps": int(plan.lf_steps),
+    "actions": np.asarray(plan.actions).tolist(),
+    "crashed": np.flatnonzero(crashed).tolist(), "arrived": np.flatnonzero(arrived).tolist()}))
+""",
+    "03_training.ipynb": """
+print(MARK + json.dumps({
+    "runs": {m: {k: r[k] for k in ("hf_samples", "lf_samples", "puzzles_found",
+                                   "puzzles_solved", "scores", "final_score")}
+             for m, r in runs.items()},
+    "buffer_size": {m: np.asarray(c.buffer.size).tolist() for m, c in carries.items()},
+    "protocol": [train_cfg.cycles, train_cfg.steps_per_cycle, train_cfg.num_envs,
+                 train_cfg.eval_every, sim_cfg.n_vehicles],
+    "dep": list(map(int, local.dep)), "success": bool(plan.success),
+    "crashed": np.flatnonzero(crashed).tolist(), "arrived": np.flatnonzero(arrived).tolist()}))
+""",
+}
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_runs(path, monkeypatch):
+def run_notebook(path: Path, monkeypatch) -> dict:
     monkeypatch.setenv("MPLBACKEND", "Agg")  # the kernel inherits it: no display needed
     notebook = nbformat.read(path, as_version=4)
+    probe = f"import json as json\nimport numpy as np\nMARK = {MARK!r}\n" + PROBES[path.name]
+    notebook.cells.append(nbformat.v4.new_code_cell(probe))
     client = NotebookClient(notebook, timeout=CELL_TIMEOUT_S, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}})
     client.execute()  # raises CellExecutionError, with the cell and traceback, on an error
+    text = "".join(out.get("text", "") for out in notebook.cells[-1].outputs
+                   if out.output_type == "stream")
+    line = next(line for line in text.splitlines() if line.startswith(MARK))
+    return json.loads(line[len(MARK):])
+
+
+def test_every_notebook_has_a_probe():
+    assert {p.name for p in NOTEBOOKS} == set(PROBES)
+
+
+def test_notebook_01_simulator(monkeypatch):
+    from mfsjax import sim
+    v = run_notebook(NOTEBOOKS[0], monkeypatch)
+    cfg = sim.SimConfig()
+    assert v["obs_shape"] == [cfg.n_vehicles, 2 + cfg.obs_laser_dim] == [6, 130]
+    # the naive episode again, in the NumPy twin from the notebook's start state
+    state = sim.np_make_state(np.asarray(v["start_pose"]), np.asarray(v["start_target"]))
+    arrivals = crashes = 0
+    for _ in range(40):
+        state, info = sim.np_step(state, sim.np_naive_policy(state, cfg), cfg)
+        arrivals, crashes = arrivals + int(info.arrived.sum()), crashes + int(info.crashed.sum())
+    assert (v["arrivals"], v["crashes"]) == (arrivals, crashes)
+    assert crashes == 2 and arrivals > 0  # "some vehicles park, two crash"
+    assert {row["n_laser"] for row in v["throughput"]} >= {0, 128}
+
+
+def test_notebook_02_local_puzzle(monkeypatch):
+    from mfsjax import puzzle, sim
+    v = run_notebook(NOTEBOOKS[1], monkeypatch)
+    assert len(v["dep"]) >= 2 and v["t"] - v["t_start"] == puzzle.T_H
+    # the same search in this process finds the same plan
+    lf = sim.SimConfig(n_vehicles=4).hf().lf().replace(n_vehicles=len(v["dep"]))
+    plan = puzzle.solve(np.asarray(v["pose"]), np.asarray(v["target"]), lf, t_multi=2,
+                        t_max=100)
+    assert v["success"] and plan.success and plan.lf_steps == v["lf_steps"] <= 100
+    np.testing.assert_allclose(plan.actions, v["actions"], atol=1e-6)
+    # replayed in HF: no dep vehicle crashed and every one arrived
+    assert not set(v["crashed"]) & set(v["dep"]) and set(v["dep"]) <= set(v["arrived"])
+
+
+def test_notebook_03_training(monkeypatch):
+    v = run_notebook(NOTEBOOKS[2], monkeypatch)
+    cycles, steps, envs, eval_every, n = v["protocol"]
+    epochs = cycles // eval_every
+    stored = [steps * envs * eval_every * (e + 1) for e in range(epochs)]
+    sac, mfs = v["runs"]["sac"], v["runs"]["mfs"]
+    assert sac["hf_samples"] == stored and sac["lf_samples"] == [0] * epochs
+    assert all(h >= s for h, s in zip(mfs["hf_samples"], stored))  # rewinds re-simulate
+    assert mfs["hf_samples"][-1] > stored[-1] and mfs["lf_samples"][-1] > 0
+    assert 0 < mfs["puzzles_solved"][-1] <= mfs["puzzles_found"][-1]
+    # every cycle stores exactly its episodes, for both methods
+    assert v["buffer_size"] == {"sac": [stored[-1] * n], "mfs": [stored[-1] * n]}
+    assert np.asarray(sac["scores"]).shape == (epochs, 1)
+    # the head-on puzzle replayed under the mixed policy: the dep vehicles arrive unharmed
+    assert v["success"] and not set(v["crashed"]) & set(v["dep"])
+    assert set(v["dep"]) <= set(v["arrived"])
