@@ -188,6 +188,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--quick", action="store_true", help="400 puzzles, 100 alone, 1 round")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
+    commit = _commit()  # the code timed (others may commit while it runs)
     if args.quick:
         args.limit, args.alone, args.rounds = 400, 100, 1
     if args.puzzles is not None:
@@ -211,7 +212,7 @@ def main(argv=None) -> dict:
     rows = [measure(puzzles, options, frozen, args.rounds, args.alone, batches)
             for options in OPTIONS.values() for frozen in (False, True)]
     print(table(rows))
-    result = {"meta": {"commit": _commit(), "cpu_count": os.cpu_count(),
+    result = {"meta": {"commit": commit, "cpu_count": os.cpu_count(),
                        "machine": platform.machine(), "processor": platform.processor(),
                        "load_average": os.getloadavg(), "puzzles": source,
                        "vehicles_per_puzzle": sizes, "t_multi": T_MULTI, "t_max": T_MAX,
