@@ -691,7 +691,7 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
                 length[s, p.env, list(p.dep)] = len(steps)
     # a rewind resets all of the environment's plans: its failed components keep none
     length[~rewind] = 0
-    retries = paused & ~rewind if mfs.mfs_cfg.failed_search == "retry" else ~paused
+    retries = paused & ~rewind if mfs.mfs_cfg.failed_search == "retry" else np.zeros_like(paused)
     counts = {"puzzles_found": found, "puzzles_solved": solved, "lf_samples": lf,
               "rewinds": rewind.sum(axis=1), "retries": retries.sum(axis=1)}
     last = {"searched": found > 0, "lf_steps": last_lf}

@@ -169,6 +169,7 @@ def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
     assert results["final_lf_samples_per_seed"] == lf.tolist()
     assert results["final_puzzles_found_per_seed"] == found.tolist()
     assert results["final_puzzles_solved_per_seed"] == solved.tolist()
+    assert results["retries"][-1] == 0  # a failed search stands: nothing retried
     # a rewind drops what it re-simulates: every cycle stores exactly its episodes
     assert np.asarray(carry.buffer.size).tolist() == [stored * SIM.n_vehicles] * TRAIN.seeds
     costs = results["costs"]
