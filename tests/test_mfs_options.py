@@ -20,16 +20,21 @@ from mfsjax.train import TrainConfig, make_trainer, train
 
 SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
 SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
+# no updates: the counts need no learning, and no update compiles
 TRAIN = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=4, steps_per_cycle=20,
-                    updates_per_cycle=2, eval_episodes=1, num_envs=3, checkpoint_every=0)
+                    updates_per_cycle=0, eval_episodes=1, num_envs=3, checkpoint_every=0)
 BASE = MFSConfig(search_decay=0.0, workers=0, run_ahead=0)  # every crash searched
 CONFIGS = {"run_ahead=0": BASE, "run_ahead=2": BASE.replace(run_ahead=2),
            "no window": BASE.replace(search_once_per_window=False)}
 
 
 class Run:
-    def __init__(self, cfg: MFSConfig):
+    def __init__(self, cfg: MFSConfig, like=None):
         trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=cfg)
+        if like is not None:  # the SAC side is the same: reuse its compiled functions
+            trainer = trainer._replace(**{name: getattr(like, name) for name in (
+                "evaluate", "cycle_metrics", "store_chunk")})
+        self.trainer = trainer
         self.records = []  # per resolve: (episode, t, t_start, decided, rewound) (S, E) each
         resolve = trainer.mfs.resolve
 
@@ -67,7 +72,10 @@ class Run:
 
 @pytest.fixture(scope="module")
 def runs():
-    return {name: Run(cfg) for name, cfg in CONFIGS.items()}
+    runs = {}
+    for name, cfg in CONFIGS.items():
+        runs[name] = Run(cfg, like=runs["run_ahead=0"].trainer if runs else None)
+    return runs
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
