@@ -133,6 +133,7 @@ def test_temperature_moves_toward_the_target_entropy(filled, log_std, direction)
     assert (float(new.log_alpha) - float(agent.log_alpha)) * direction > 0
 
 
+@pytest.mark.slow  # a learning test: 800 updates
 def test_critic_learns_a_known_q():
     """A probe: constant reward 1 and no terminals give Q = 1 / (1 - gamma) at the fixed point
     (the entropy bonus vanishes with a tiny temperature)."""
