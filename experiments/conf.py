@@ -36,10 +36,10 @@ from mfsjax.train import TrainConfig
 EXPERIMENTS = ("demo", "train", "dfs_table", "fidelity_cost", "data_cost", "compare",
                "crash_puzzles")
 MFS_PRESETS = {
-    "paper": {"search_decay": 0.0},
+    "paper": {"search_decay": 0.0, "search": {"drop_undo": False, "prune_visited": False}},
     "authors": {"search_decay": 11.513, "search_window": "start", "failed_search": "retry",
                 "lf_neighbours": "frozen", "open_loop_plans": True,
-                "search": {"n_actions": 3, "drop_undo": True}},
+                "search": {"n_actions": 3, "drop_undo": True, "prune_visited": False}},
 }
 DEFAULT_MFS = "authors"  # the preset that saves more HF samples at SAC's final score
 TOP_LEVEL_TRAIN_FIELDS = ("method", "seed", "seeds")  # TrainConfig fields set at the top level

@@ -49,6 +49,7 @@ VARIANTS = {
     "paper": {},
     "code": {"n_actions": 3, "drop_undo": True},
     "visited": {"prune_visited": True},
+    "mfs": {"drop_undo": True, "prune_visited": True},  # MFSConfig's default search
     "unbounded": {"horizon": None},
 }
 SCENES = {"reset": sim.reset, "crossing": sim.crossing_scene}

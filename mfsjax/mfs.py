@@ -68,13 +68,19 @@ LF_NEIGHBOURS = ("absent", "frozen")
 _check = checker("MFSConfig")
 
 
+# the search that solved the most real crash puzzles at t_max 100 (experiment crash_puzzles)
+MFS_SEARCH = SearchConfig(drop_undo=True, prune_visited=True)
+
+
 @dataclass(frozen=True)
 class MFSConfig:
     """Settings of the methods `mfs` and `expert` (method `sac` ignores them).
 
-    search: the DFS's settings (SearchConfig's defaults: the paper's t_multi 2, t_max 100,
-    Figure 5's six actions; n_actions=3 and drop_undo=True are the authors' code); its
-    horizon, the longest plan in MDP steps, must be an int here (plans have a fixed buffer).
+    search: the DFS's settings; by default the paper's t_multi 2, t_max 100 and Figure 5's six
+    actions with drop_undo and prune_visited, which solved 98-99% of real crash puzzles
+    against 76-80% for the paper's plain search (SearchConfig()); n_actions=3 and drop_undo
+    are the authors' code. Its horizon, the longest plan in MDP steps, must be an int here
+    (plans have a fixed buffer).
     search_once_per_window: after a rewind for a crash at episode step t, crashes at steps
     <= t of that episode start no search (as the authors' code). workers: processes solving
     the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU, but
@@ -109,7 +115,7 @@ class MFSConfig:
     failed_search: str = "stand"
     lf_neighbours: str = "absent"
     open_loop_plans: bool = False
-    search: SearchConfig = SearchConfig()  # a mapping of its fields is converted
+    search: SearchConfig = MFS_SEARCH  # a mapping of its fields is converted
     overlap_search: bool = False  # decide a chunk's puzzles while the next chunk runs
     workers: int = -1
     parallel_min: int = 16

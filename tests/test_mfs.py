@@ -19,7 +19,7 @@ from mfsjax import mfs, sim
 from mfsjax.actors import load_expert
 from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.mfs import MFSConfig, Solver, make_mfs, run_cycle
-from mfsjax.puzzle import Puzzle, extract_puzzles, solve
+from mfsjax.puzzle import Puzzle, SearchConfig, extract_puzzles, solve
 from mfsjax.rollout import TrainCarry, explore_policy
 from mfsjax.sac import SACConfig, buffer_init, make_sac
 from mfsjax.tally import Tally
@@ -31,7 +31,7 @@ SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=
 TRAIN = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
                     updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
 # every crash searched (no gate): the planted test covers the default, no overlap
-MFS_CFG = MFSConfig(overlap_search=True, search_decay=0.0)
+MFS_CFG = MFSConfig(overlap_search=True, search_decay=0.0, search=SearchConfig())  # paper's
 
 # the planted puzzle: two vehicles whose straight paths cross the origin at the same time
 T_PLANT = 40
@@ -69,6 +69,7 @@ def planted():
     env = NavigationEnv(HF)
     rollout = make_mfs(env, to_first_target,
                        MFSConfig(keep_crash_transitions=True, overlap_search=False,
+                                 search=SearchConfig(),
                                  search_decay=0.0), num_envs=1)
     batch = lambda x: jnp.asarray(x)[None, None]
     carry = TrainCarry(  # one seed, one environment

@@ -160,12 +160,12 @@ def test_the_solver_passes_the_other_vehicles_only_when_frozen():
     assert absent.lf_steps == alone.lf_steps and frozen.lf_steps > alone.lf_steps
 
 
-GATED = MFSConfig(search_decay=1.0, search_window="start", failed_search="retry",
+GATED = MFSConfig(search_decay=3.0, search_window="start", failed_search="retry",
                   lf_neighbours="frozen", open_loop_plans=True,
                   search=SearchConfig(n_actions=3, drop_undo=True),
                   workers=0)
 TRAIN3 = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
-                     updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
+                     updates_per_cycle=4, eval_episodes=2, num_envs=8, checkpoint_every=0)
 SIM3 = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
 
 
@@ -192,7 +192,7 @@ def compose_mfs(overrides):
 
 
 def test_the_presets_compose_and_fields_override_them():
-    assert compose_mfs(["mfs=paper"]) == MFSConfig(search_decay=0.0)
+    assert compose_mfs(["mfs=paper"]) == MFSConfig(search_decay=0.0, search=SearchConfig())
     authors = compose_mfs(["mfs=authors"])
     assert authors == MFSConfig(**MFS_PRESETS["authors"])
     assert (authors.failed_search, authors.lf_neighbours, authors.search.n_actions) == (
