@@ -58,8 +58,8 @@ class SAC(NamedTuple):
 
 
 def polyak(target, online, tau: float):
-    """tau * online + (1 - tau) * target, leaf by leaf."""
-    return jax.tree.map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
+    """tau * online + (1 - tau) * target, leaf by leaf (optax.incremental_update)."""
+    return optax.incremental_update(online, target, tau)
 
 
 def _all_finite(tree) -> Array:
