@@ -621,7 +621,13 @@ class MFS(NamedTuple):
     mfs_cfg: MFSConfig
     expert: bool
     horizon: int  # plan horizon H
-    traces: Counter  # traces per function (each should be 1)
+    # traces per function (each should be 1). Not chex.assert_max_traces: its counter is global
+    # and keyed by the call stack and source where the function is wrapped, so every MFS built
+    # in one process (one per configuration: tests, benchmarks, sweeps) would share one count
+    # per function and a second MFS's first, legitimate trace raises (checked: two jitted
+    # closures from one factory); it cannot wrap the functools.partial objects used here
+    # (inspect.getsource fails); and it only raises, where tests read these counts per MFS.
+    traces: Counter
 
 
 def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
