@@ -113,203 +113,274 @@ def state_key(pose, active, grid) -> tuple:
     return (active.tobytes(), cell.tobytes())
 
 
+class _Setup:
+    """What every round of `solve_frontier` reads and never changes: the search's sizes, the
+    combined orders and pairs of up to `width` vehicles, the arcs, the distances that decide a
+    crash or an arrival, and the puzzles' targets and obstacles padded to (B, width / M, 2)."""
+
+    def __init__(self, puzzles, cfg: SimConfig, search):
+        self.cfg, self.search = cfg, search
+        self.sizes = np.array([len(p[0]) for p in puzzles])
+        fixed_sizes = np.array([len(p[2]) for p in puzzles])
+        self.width = width = int(self.sizes.max())
+        self.actions, self.t_multi = actions, t_multi = search.n_actions, search.t_multi
+        self.budget = budget = search.t_max // t_multi  # children a search can afford
+        # a node's children looked at: the budget is spent before the (budget + 2)th (one
+        # more may be the dropped undo child)
+        self.length = length = min(budget + 2, actions ** width)
+        self.positions, self.counts, self.rank, self.rank_start = _orders(width, actions, length)
+        self.first, self.second, self.pair_counts = _pairs(width)
+        self.max_depth = budget + 1 if search.horizon is None else search.horizon // t_multi
+        self.arcs = np.stack(arc_table(cfg, t_multi))  # (3, 6, S): forward, left, turn
+        self.steps = self.arcs.shape[-1]
+        self.threshold = (2 * cfg.vehicle_radius + search.margin) ** 2
+        self.reach = (cfg.reach_radius - search.margin) ** 2
+        self.limit = cfg.arena_half_size - cfg.vehicle_radius - search.margin
+        # no trajectory leaves the disc of this radius around its start (rotation keeps
+        # lengths; the slack covers rounding): obstacles and pairs farther apart are never
+        # checked
+        travel = float(np.hypot(self.arcs[0], self.arcs[1]).max()) + 1e-6
+        self.obstacle_reach = (travel + np.sqrt(self.threshold)) ** 2
+
+        self.owner_v, self.slot_v, _ = _segments(self.sizes)
+        self.target = np.zeros((len(puzzles), width, 2))
+        self.target[self.owner_v, self.slot_v] = np.concatenate([p[1] for p in puzzles])
+        self.obstacles = np.full((len(puzzles), int(fixed_sizes.max()), 2), FAR)
+        if self.obstacles.shape[1]:
+            owner_o, slot_o, _ = _segments(fixed_sizes)
+            self.obstacles[owner_o, slot_o] = np.concatenate([p[2] for p in puzzles])
+
+        self.columns = np.arange(length)
+        self.sub_steps = np.arange(self.steps)
+        # (width + 1, width, L): the queue position of each slot's action in each child
+        self.by_slot = np.ascontiguousarray(self.positions.transpose(0, 2, 1))
+        self.beyond = self.columns >= self.counts[:, None]  # (width + 1, L): past the last action
+        self.pair_valid = np.arange(self.first.shape[1]) < self.pair_counts[:, None]
+        self.slot_valid = np.arange(width) < np.arange(width + 1)[:, None]
+
+
+class _Searches:
+    """The searches' shared state: the node and row tables, and per search its stack of nodes
+    (B, depth + 1) and top, status, LF steps, nodes expanded, deepest depth and (with
+    prune_visited) the set of state keys it has visited."""
+
+    def __init__(self, puzzles, setup: _Setup):
+        count, width, search = len(puzzles), setup.width, setup.search
+        self.nodes = _Table(16 * count, pose=((width, 3), np.float64), active=((width,), bool),
+                            action=((width,), np.int64), depth=((), np.int64),
+                            owner=((), np.int64), expanded=((), bool), k=((), np.int64),
+                            row=((), np.int64), cursor=((), np.int64), undo=((), np.int64, -1),
+                            crash=((setup.length,), bool))  # new: not expanded, cursor 0, no undo
+        self.rows = _Table(32 * count, vehicle=((), np.int64), queue=((setup.actions,), np.int64),
+                           end=((setup.actions, 3), np.float64),
+                           arrived=((setup.actions,), bool))
+        nodes = self.nodes
+        roots = nodes.add(count)
+        nodes.pose[setup.owner_v, setup.slot_v] = np.concatenate([p[0] for p in puzzles])
+        nodes.active[roots] = np.arange(width) < setup.sizes[:, None]
+        nodes.action[roots] = -1
+        nodes.owner[roots] = roots
+
+        self.stack = np.zeros((count, min(setup.max_depth, setup.budget) + 1), dtype=np.int64)
+        self.stack[:, 0] = roots
+        self.top = np.zeros(count, dtype=np.int64)
+        self.status = np.zeros(count, dtype=np.int8)
+        self.lf_steps = np.zeros(count, dtype=np.int64)
+        self.expanded = np.zeros(count, dtype=np.int64)
+        self.deepest = np.zeros(count, dtype=np.int64)
+        self.visited = None
+        if search.prune_visited:
+            self.visited = [
+                {state_key(nodes.pose[b, :n], nodes.active[b, :n], search.visited_grid)}
+                for b, n in enumerate(setup.sizes.tolist())]
+
+
 def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
     """The searches of puzzles [(pose (n, 3), target (n, 2), obstacles (m, 2))] (float64
     arrays) under SearchConfig `search` (its trace aside): per puzzle (success, actions
     (steps, n, 2), lf_steps, nodes, depth) as in `search.Plan`."""
-    count = len(puzzles)
-    if count == 0:
+    if len(puzzles) == 0:
         return []
-    sizes = np.array([len(p[0]) for p in puzzles])
-    fixed_sizes = np.array([len(p[2]) for p in puzzles])
-    width = int(sizes.max())
-    actions, t_multi = search.n_actions, search.t_multi
-    budget = search.t_max // t_multi  # children a search can afford
-    length = min(budget + 2, actions ** width)  # a node's children looked at; the budget
-    # is spent before the (budget + 2)th (one more may be the dropped undo child)
-    positions, counts, rank, rank_start = _orders(width, actions, length)
-    first, second, pair_counts = _pairs(width)
-    max_depth = budget + 1 if search.horizon is None else search.horizon // t_multi
-    arcs = np.stack(arc_table(cfg, t_multi))  # (3, 6, S): forward, left, turn
-    steps = arcs.shape[-1]
-    threshold = (2 * cfg.vehicle_radius + search.margin) ** 2
-    reach = (cfg.reach_radius - search.margin) ** 2
-    limit = cfg.arena_half_size - cfg.vehicle_radius - search.margin
-    # no trajectory leaves the disc of this radius around its start (rotation keeps lengths;
-    # the slack covers rounding): obstacles and pairs farther apart are never checked
-    travel = float(np.hypot(arcs[0], arcs[1]).max()) + 1e-6
-
-    owner_v, slot_v, _ = _segments(sizes)
-    target = np.zeros((count, width, 2))
-    target[owner_v, slot_v] = np.concatenate([p[1] for p in puzzles])
-    obstacles = np.full((count, int(fixed_sizes.max()), 2), FAR)
-    if obstacles.shape[1]:
-        owner_o, slot_o, _ = _segments(fixed_sizes)
-        obstacles[owner_o, slot_o] = np.concatenate([p[2] for p in puzzles])
-
-    nodes = _Table(16 * count, pose=((width, 3), np.float64), active=((width,), bool),
-                   action=((width,), np.int64), depth=((), np.int64), owner=((), np.int64),
-                   expanded=((), bool), k=((), np.int64), row=((), np.int64),
-                   cursor=((), np.int64), undo=((), np.int64, -1),
-                   crash=((length,), bool))  # a new node: not expanded, cursor 0, no undo
-    rows = _Table(32 * count, vehicle=((), np.int64), queue=((actions,), np.int64),
-                  end=((actions, 3), np.float64), arrived=((actions,), bool))
-    roots = nodes.add(count)
-    nodes.pose[owner_v, slot_v] = np.concatenate([p[0] for p in puzzles])
-    nodes.active[roots] = np.arange(width) < sizes[:, None]
-    nodes.action[roots] = -1
-    nodes.owner[roots] = roots
-
-    stack = np.zeros((count, min(max_depth, budget) + 1), dtype=np.int64)
-    stack[:, 0] = roots
-    top = np.zeros(count, dtype=np.int64)
-    status = np.zeros(count, dtype=np.int8)
-    lf_steps = np.zeros(count, dtype=np.int64)
-    expanded = np.zeros(count, dtype=np.int64)
-    deepest = np.zeros(count, dtype=np.int64)
-    visited = None
-    if search.prune_visited:
-        visited = [{state_key(nodes.pose[b, :n], nodes.active[b, :n], search.visited_grid)}
-                   for b, n in enumerate(sizes.tolist())]
-    columns = np.arange(length)
-    sub_steps = np.arange(steps)
-    by_slot = np.ascontiguousarray(positions.transpose(0, 2, 1))  # (width + 1, width, L)
-    beyond = columns >= counts[:, None]  # (width + 1, L): past the last combined action
-    pair_valid = np.arange(first.shape[1]) < pair_counts[:, None]
-    slot_valid = np.arange(width) < np.arange(width + 1)[:, None]
-    obstacle_reach = (travel + np.sqrt(threshold)) ** 2
-
-    def expand(ids):
-        """Fill the expansion of nodes `ids` (their active vehicles' rows, crash flags,
-        undo column)."""
-        active = nodes.active[ids]
-        k = active.sum(1)
-        node_r, vehicle = np.nonzero(active)  # node-major, vehicles ascending
-        row_start = np.cumsum(k) - k
-        slot = np.arange(len(vehicle)) - row_start[node_r]
-        parent = ids[node_r]
-        start = nodes.pose[parent, vehicle]  # (V, 3)
-        aim = target[nodes.owner[parent], vehicle]  # (V, 2)
-        c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
-        dx, dy = aim[:, 0] - start[:, 0], aim[:, 1] - start[:, 1]
-        queue = _queues(dx * c + dy * s, dy * c - dx * s, cfg, actions)  # `preference_queues`
-        ahead, side, turned = arcs[:, queue]  # (V, A, S) each
-        c, s = c[:, None, None], s[:, None, None]
-        x = start[:, 0, None, None] + ahead * c - side * s
-        y = start[:, 1, None, None] + ahead * s + side * c
-        near_aim = (aim[:, 0, None, None] - x) ** 2 + (aim[:, 1, None, None] - y) ** 2 < reach
-        arrived = near_aim.any(-1)
-        last = np.where(arrived, near_aim.argmax(-1), steps - 1)  # (V, A) sub-step it stops at
-        presence = sub_steps <= last[..., None]
-        wall = np.zeros(queue.shape, dtype=bool)
-        if cfg.walls:
-            wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
-        if obstacles.shape[1]:
-            fixed = obstacles[nodes.owner[parent]]  # (V, M, 2)
-            gap = ((fixed - start[:, None, :2]) ** 2).sum(-1)
-            close = np.flatnonzero((gap < obstacle_reach).any(1))
-            if close.size:
-                fixed = fixed[close][:, None, None]  # (C, 1, 1, M, 2)
-                near = ((x[close][..., None] - fixed[..., 0]) ** 2
-                        + (y[close][..., None] - fixed[..., 1]) ** 2 < threshold).any(-1)
-                wall[close] |= np.any(presence[close] & near, axis=-1)
-        at = np.arange(last.size) * steps + last.ravel()
-        end = np.stack([x.ravel()[at], y.ravel()[at], dynamics.wrap_angle(
-            start[:, 2, None] + turned.reshape(-1)[at].reshape(last.shape)).ravel()], -1)
-
-        # crash flags of the first `length` children: a wall or obstacle, or a pair that meets
-        chosen = by_slot[k[node_r], slot]  # (V, L) each row's queue position per child
-        crash = np.logical_or.reduceat(wall[np.arange(len(wall))[:, None], chosen],
-                                       row_start) | beyond[k]
-        if width > 1 and k.max() > 1:
-            node_p, pair = np.nonzero(pair_valid[k])  # node-major
-            ri = row_start[node_p] + first[k[node_p], pair]
-            rj = ri + (second - first)[k[node_p], pair]
-            dx = x[ri][:, :, None] - x[rj][:, None, :]  # (P, A, A, S)
-            dy = y[ri][:, :, None] - y[rj][:, None, :]
-            both = presence[ri][:, :, None] & presence[rj][:, None, :]
-            meets = np.any((dx * dx + dy * dy < threshold) & both, axis=-1)  # (P, A, A)
-            hits = meets[np.arange(len(ri))[:, None], chosen[ri], chosen[rj]]  # (P, L)
-            count_p = pair_counts[k]
-            paired = np.flatnonzero(count_p)
-            crash[paired] |= np.logical_or.reduceat(hits, (np.cumsum(count_p) - count_p)[paired])
-        nodes.k[ids], nodes.crash[ids], nodes.expanded[ids] = k, crash, True
-        if search.drop_undo:
-            inverse = np.asarray(INVERSE)[nodes.action[parent, vehicle]]
-            match = queue == inverse[:, None]
-            found = np.logical_and.reduceat(match.any(1), row_start)
-            code = np.add.reduceat(match.argmax(1) * actions ** slot, row_start)
-            code = np.where(found, code, 0)
-            nodes.undo[ids] = np.where(found & (nodes.depth[ids] > 0),
-                                       rank[rank_start[k] + code], -1)
-        new = rows.add(len(vehicle))
-        nodes.row[ids] = new[row_start]
-        rows.vehicle[new], rows.queue[new], rows.end[new], rows.arrived[new] = (
-            vehicle, queue, end.reshape(queue.shape + (3,)), arrived)
-
-    def push(run, ids, column):
-        """Take child `column` of nodes `ids`, the tops of searches `run`."""
-        k = nodes.k[ids]
-        which, slot = np.nonzero(slot_valid[k])
-        r = nodes.row[ids][which] + slot
-        p = positions[k[which], column[which], slot]
-        vehicle = rows.vehicle[r]
-        pose, active = nodes.pose[ids], nodes.active[ids]
-        action = np.full(active.shape, -1)
-        pose[which, vehicle] = rows.end[r, p]
-        active[which, vehicle] = ~rows.arrived[r, p]
-        action[which, vehicle] = rows.queue[r, p]
-        if visited is not None:
-            fresh = np.ones(len(run), dtype=bool)
-            for g, (b, n) in enumerate(zip(run.tolist(), sizes[run].tolist())):
-                state = state_key(pose[g, :n], active[g, :n], search.visited_grid)
-                fresh[g] = state not in visited[b]
-                visited[b].add(state)
-            run, ids, pose, active, action = (a[fresh] for a in (run, ids, pose, active, action))
-        new = nodes.add(len(run))
-        depth = nodes.depth[ids] + 1
-        nodes.pose[new], nodes.active[new], nodes.action[new] = pose, active, action
-        nodes.depth[new], nodes.owner[new] = depth, run
-        top[run] += 1
-        stack[run, top[run]] = new
-        deepest[run] = np.maximum(deepest[run], depth)
-        status[run[~active.any(1)]] = SOLVED
-
-    run = np.arange(count)
+    setup = _Setup(puzzles, cfg, search)
+    state = _Searches(puzzles, setup)
+    run = np.arange(len(puzzles))
     while run.size:
-        ids = stack[run, top[run]]
-        fresh = ~nodes.expanded[ids]
-        deep = fresh & (nodes.depth[ids] >= max_depth)
-        if deep.any():  # a node at the horizon has no children: back to its parent
-            top[run[deep]] -= 1
-            status[run[deep & (top[run] < 0)]] = FAILED
-            run = run[status[run] == RUNNING]
-            ids = stack[run, top[run]]
-            fresh = ~nodes.expanded[ids]
-        if fresh.any():
-            expand(ids[fresh])
-            expanded[run[fresh]] += 1
-        cursor, undo = nodes.cursor[ids], nodes.undo[ids]
-        open_ = ~nodes.crash[ids] & (columns >= cursor[:, None]) & (columns != undo[:, None])
-        has = open_.any(1)
-        column = open_.argmax(1)
-        stop = np.where(has, column + 1, counts[nodes.k[ids]])
-        tried = stop - cursor - ((undo >= cursor) & (undo < stop))
-        left_ = (search.t_max - lf_steps[run]) // t_multi
-        spent = tried > left_  # the budget ends before the child (or the node's last child)
-        lf_steps[run] += np.minimum(tried, left_) * t_multi
-        status[run[spent]] = FAILED
-        back = ~has & ~spent
-        top[run[back]] -= 1
-        status[run[back & (top[run] < 0)]] = FAILED
-        go = has & ~spent
-        if go.any():
-            nodes.cursor[ids[go]] = column[go] + 1
-            push(run[go], ids[go], column[go])
-        run = run[status[run] == RUNNING]
+        run = _round(setup, state, run)
+    return _plans(setup.sizes, state.status, state.stack, state.top, state.nodes.action,
+                  state.lf_steps, state.expanded, state.deepest, setup.t_multi)
 
-    return _plans(sizes, status, stack, top, nodes.action, lf_steps, expanded,
-                  deepest, t_multi)
+
+def _round(setup: _Setup, state: _Searches, run):
+    """One step of each running search `run`: back off the nodes at the horizon, expand the
+    fresh tops, then take each top's next open child, pop the node with none left, or fail
+    where the budget is spent. -> the searches still running."""
+    nodes, top, status = state.nodes, state.top, state.status
+    ids = state.stack[run, top[run]]
+    fresh = ~nodes.expanded[ids]
+    deep = fresh & (nodes.depth[ids] >= setup.max_depth)
+    if deep.any():  # a node at the horizon has no children: back to its parent
+        top[run[deep]] -= 1
+        status[run[deep & (top[run] < 0)]] = FAILED
+        run = run[status[run] == RUNNING]
+        ids = state.stack[run, top[run]]
+        fresh = ~nodes.expanded[ids]
+    if fresh.any():
+        _expand(setup, state, ids[fresh])
+        state.expanded[run[fresh]] += 1
+    cursor, undo = nodes.cursor[ids], nodes.undo[ids]
+    columns = setup.columns
+    open_ = ~nodes.crash[ids] & (columns >= cursor[:, None]) & (columns != undo[:, None])
+    has = open_.any(1)
+    column = open_.argmax(1)
+    stop = np.where(has, column + 1, setup.counts[nodes.k[ids]])
+    tried = stop - cursor - ((undo >= cursor) & (undo < stop))
+    left_ = (setup.search.t_max - state.lf_steps[run]) // setup.t_multi
+    spent = tried > left_  # the budget ends before the child (or the node's last child)
+    state.lf_steps[run] += np.minimum(tried, left_) * setup.t_multi
+    status[run[spent]] = FAILED
+    back = ~has & ~spent
+    top[run[back]] -= 1
+    status[run[back & (top[run] < 0)]] = FAILED
+    go = has & ~spent
+    if go.any():
+        nodes.cursor[ids[go]] = column[go] + 1
+        _push(setup, state, run[go], ids[go], column[go])
+    return run[status[run] == RUNNING]
+
+
+def _expand(setup: _Setup, state: _Searches, ids):
+    """Fill the expansion of nodes `ids`: their active vehicles' rows (queue, end pose,
+    arrival of each action), the crash flags of their first children, their undo column."""
+    nodes = state.nodes
+    active = nodes.active[ids]
+    k = active.sum(1)
+    node_r, vehicle = np.nonzero(active)  # node-major, vehicles ascending
+    row_start = np.cumsum(k) - k
+    slot = np.arange(len(vehicle)) - row_start[node_r]
+    parent = ids[node_r]
+    owner, start = nodes.owner[parent], nodes.pose[parent, vehicle]  # (V,), (V, 3)
+    queue, x, y, presence, arrived, end = _trajectories(setup, start, setup.target[owner, vehicle])
+    wall = _solo_crashes(setup, start, owner, x, y, presence)
+    chosen = setup.by_slot[k[node_r], slot]  # (V, L) each row's queue position per child
+    crash = np.logical_or.reduceat(wall[np.arange(len(wall))[:, None], chosen],
+                                   row_start) | setup.beyond[k]
+    if setup.width > 1 and k.max() > 1:
+        _add_pair_crashes(setup, crash, k, row_start, chosen, x, y, presence)
+    nodes.k[ids], nodes.crash[ids], nodes.expanded[ids] = k, crash, True
+    if setup.search.drop_undo:
+        nodes.undo[ids] = _undo_columns(setup, nodes, ids, parent, vehicle, queue, k, slot,
+                                        row_start)
+    new = state.rows.add(len(vehicle))
+    nodes.row[ids] = new[row_start]
+    rows = state.rows
+    rows.vehicle[new], rows.queue[new], rows.end[new], rows.arrived[new] = (
+        vehicle, queue, end.reshape(queue.shape + (3,)), arrived)
+
+
+def _trajectories(setup: _Setup, start, aim):
+    """The free trajectories of vehicles at `start` (V, 3) aiming at `aim` (V, 2), one per
+    action of their preference queues: queue (V, A); sub-step positions x, y and presence
+    (V, A, S) (present up to the sub-step it arrives at); arrived (V, A); end (V * A, 3)."""
+    c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
+    dx, dy = aim[:, 0] - start[:, 0], aim[:, 1] - start[:, 1]
+    queue = _queues(dx * c + dy * s, dy * c - dx * s, setup.cfg, setup.actions)
+    ahead, side, turned = setup.arcs[:, queue]  # (V, A, S) each
+    c, s = c[:, None, None], s[:, None, None]
+    x = start[:, 0, None, None] + ahead * c - side * s
+    y = start[:, 1, None, None] + ahead * s + side * c
+    near_aim = (aim[:, 0, None, None] - x) ** 2 + (aim[:, 1, None, None] - y) ** 2 < setup.reach
+    arrived = near_aim.any(-1)
+    last = np.where(arrived, near_aim.argmax(-1), setup.steps - 1)  # (V, A) sub-step it stops
+    presence = setup.sub_steps <= last[..., None]
+    at = np.arange(last.size) * setup.steps + last.ravel()
+    end = np.stack([x.ravel()[at], y.ravel()[at], dynamics.wrap_angle(
+        start[:, 2, None] + turned.reshape(-1)[at].reshape(last.shape)).ravel()], -1)
+    return queue, x, y, presence, arrived, end
+
+
+def _solo_crashes(setup: _Setup, start, owner, x, y, presence):
+    """(V, A): whether each trajectory leaves the walls or meets one of its puzzle's
+    obstacles (only the obstacles it can reach from `start` are checked)."""
+    wall = np.zeros(x.shape[:2], dtype=bool)
+    if setup.cfg.walls:
+        limit = setup.limit
+        wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
+    if setup.obstacles.shape[1]:
+        fixed = setup.obstacles[owner]  # (V, M, 2)
+        gap = ((fixed - start[:, None, :2]) ** 2).sum(-1)
+        close = np.flatnonzero((gap < setup.obstacle_reach).any(1))
+        if close.size:
+            fixed = fixed[close][:, None, None]  # (C, 1, 1, M, 2)
+            near = ((x[close][..., None] - fixed[..., 0]) ** 2
+                    + (y[close][..., None] - fixed[..., 1]) ** 2 < setup.threshold).any(-1)
+            wall[close] |= np.any(presence[close] & near, axis=-1)
+    return wall
+
+
+def _add_pair_crashes(setup: _Setup, crash, k, row_start, chosen, x, y, presence):
+    """Flag in crash (N, L) the children where a pair of the node's vehicles meets."""
+    first, pair_counts = setup.first, setup.pair_counts
+    node_p, pair = np.nonzero(setup.pair_valid[k])  # node-major
+    ri = row_start[node_p] + first[k[node_p], pair]
+    rj = ri + (setup.second - first)[k[node_p], pair]
+    dx = x[ri][:, :, None] - x[rj][:, None, :]  # (P, A, A, S)
+    dy = y[ri][:, :, None] - y[rj][:, None, :]
+    both = presence[ri][:, :, None] & presence[rj][:, None, :]
+    meets = np.any((dx * dx + dy * dy < setup.threshold) & both, axis=-1)  # (P, A, A)
+    hits = meets[np.arange(len(ri))[:, None], chosen[ri], chosen[rj]]  # (P, L)
+    count_p = pair_counts[k]
+    paired = np.flatnonzero(count_p)
+    crash[paired] |= np.logical_or.reduceat(hits, (np.cumsum(count_p) - count_p)[paired])
+
+
+def _undo_columns(setup: _Setup, nodes, ids, parent, vehicle, queue, k, slot, row_start):
+    """(N,): the column of the child that exactly retraces each node's move (every vehicle
+    takes its parent action's inverse), -1 where there is none (roots, or beyond `length`)."""
+    actions = setup.actions
+    inverse = np.asarray(INVERSE)[nodes.action[parent, vehicle]]
+    match = queue == inverse[:, None]
+    found = np.logical_and.reduceat(match.any(1), row_start)
+    code = np.add.reduceat(match.argmax(1) * actions ** slot, row_start)
+    code = np.where(found, code, 0)
+    return np.where(found & (nodes.depth[ids] > 0), setup.rank[setup.rank_start[k] + code], -1)
+
+
+def _push(setup: _Setup, state: _Searches, run, ids, column):
+    """Take child `column` of nodes `ids`, the tops of searches `run` (with prune_visited,
+    not where its state was visited before)."""
+    nodes, rows = state.nodes, state.rows
+    k = nodes.k[ids]
+    which, slot = np.nonzero(setup.slot_valid[k])
+    r = nodes.row[ids][which] + slot
+    p = setup.positions[k[which], column[which], slot]
+    vehicle = rows.vehicle[r]
+    pose, active = nodes.pose[ids], nodes.active[ids]
+    action = np.full(active.shape, -1)
+    pose[which, vehicle] = rows.end[r, p]
+    active[which, vehicle] = ~rows.arrived[r, p]
+    action[which, vehicle] = rows.queue[r, p]
+    if state.visited is not None:
+        fresh = _unvisited(setup, state.visited, run, pose, active)
+        run, ids, pose, active, action = (a[fresh] for a in (run, ids, pose, active, action))
+    new = nodes.add(len(run))
+    depth = nodes.depth[ids] + 1
+    nodes.pose[new], nodes.active[new], nodes.action[new] = pose, active, action
+    nodes.depth[new], nodes.owner[new] = depth, run
+    state.top[run] += 1
+    state.stack[run, state.top[run]] = new
+    state.deepest[run] = np.maximum(state.deepest[run], depth)
+    state.status[run[~active.any(1)]] = SOLVED
+
+
+def _unvisited(setup: _Setup, visited, run, pose, active) -> np.ndarray:
+    """(G,) bool: whether each new state of searches `run` is one its search has not visited
+    (each is marked visited)."""
+    fresh = np.ones(len(run), dtype=bool)
+    for g, (b, n) in enumerate(zip(run.tolist(), setup.sizes[run].tolist())):
+        key = state_key(pose[g, :n], active[g, :n], setup.search.visited_grid)
+        fresh[g] = key not in visited[b]
+        visited[b].add(key)
+    return fresh
 
 
 def _plans(sizes, status, stack, top, action, lf_steps, expanded, deepest, t_multi):
