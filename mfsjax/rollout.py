@@ -59,20 +59,42 @@ class Explorer(NamedTuple):
     cycle, uniform, tally) -> (carry, Trajectory (S, T, E, ...), tally) rolls out training
     cycle `cycle` (uniform: () bool, the warm-up's random actions; tally: a
     `mfsjax.tally.Tally` the cycle's counts are added to), close() after the last cycle
-    (a search pool's processes end)."""
+    (a search pool's processes end).
+
+    run_epoch, where the method's whole epoch runs on the device (sac; None where the cycles
+    need the host, as mfs's searches do): run_epoch(carry, tally) -> (carry, tally,
+    EpochOutputs) runs an epoch's cycles, each rolled out, stored and updated, as one compiled
+    call without a host wait between them."""
 
     init: Callable[[], None]
     run_cycle: Callable
     close: Callable[[], None]
+    run_epoch: Callable | None = None
 
 
-def sac_explorer(rollout_cycle: Callable, hf_per_cycle: int) -> Explorer:
+class EpochOutputs(NamedTuple):
+    """What a device epoch of C cycles reports to the host (leading (C, S) axes)."""
+
+    finite: Array  # (C, S) bool: the cycle's actions were finite (else it was not stored)
+    cycle_metrics: Any  # the trainer's CycleMetrics (C, S)
+    warm: Array  # (C,) bool: the cycle ran its updates (the warm-up was over)
+    update_metrics: Any  # UpdateMetrics (C, S, K), meaningful where warm; None without updates
+
+
+def sac_explorer(rollout_cycle: Callable, hf_per_cycle: int,
+                 epoch: Callable | None = None, cycles: int = 1) -> Explorer:
     """Method sac: rollout_cycle(carry, uniform) -> (carry, Trajectory) is the whole cycle,
-    hf_per_cycle HF samples (steps per cycle x environments) each."""
+    hf_per_cycle HF samples (steps per cycle x environments) each; epoch(carry) -> (carry,
+    EpochOutputs), when given, runs an epoch of `cycles` cycles on the device."""
     def run_cycle(carry, cycle, uniform, tally):
         carry, trajectory = rollout_cycle(carry, uniform)
         return carry, trajectory, tally.add(hf_samples=hf_per_cycle)
-    return Explorer(init=lambda: None, run_cycle=run_cycle, close=lambda: None)
+
+    def run_epoch(carry, tally):
+        carry, outputs = epoch(carry)
+        return carry, tally.add(hf_samples=hf_per_cycle * cycles), outputs
+    return Explorer(init=lambda: None, run_cycle=run_cycle, close=lambda: None,
+                    run_epoch=None if epoch is None else run_epoch)
 
 
 def explore_policy(sac: SAC) -> Callable:
@@ -84,14 +106,26 @@ def explore_policy(sac: SAC) -> Callable:
     return policy
 
 
-def make_policy_rollout(env: NavigationEnv, policy: Callable, steps: int) -> Callable:
+def make_policy_rollout(env: NavigationEnv, policy: Callable, steps: int,
+                        axis_name: str | None = None) -> Callable:
     """rollout(policy_params, env_state (E), obs (E, n, o), key) -> (env_state, obs), Trajectory.
 
     Environments whose episode is truncated are reset after storing the transition, whose
     next_obs stays the observation at the time limit (bootstrapped through, not terminal).
+    The reset (scene sampling and its laser, most of a step's cost) is computed only on steps
+    where some environment's episode ends, by a lax.cond outside the per-environment vmap.
+    axis_name: the vmap axis the rollout is mapped over (the trainer's seeds), so that the
+    condition is one for all of it: a condition that differs along a vmapped axis would make
+    the cond a select that computes the reset on every step again.
     """
     def rollout(params, env_state: EnvState, obs, key):
         num_envs = obs.shape[0]
+
+        def reset_ended(k_reset, truncated, next_state, next_obs):
+            reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+            pick = lambda fresh, old: jnp.where(
+                truncated.reshape(truncated.shape + (1,) * (old.ndim - 1)), fresh, old)
+            return jax.tree.map(pick, reset_state, next_state), pick(reset_obs, next_obs)
 
         def body(carry, step_key):
             env_state, obs = carry
@@ -99,10 +133,11 @@ def make_policy_rollout(env: NavigationEnv, policy: Callable, steps: int) -> Cal
             action = policy(params, obs, env_state, k_act)
             next_obs, next_state, reward, terminated, truncated, info = jax.vmap(env.step)(
                 jax.random.split(k_step, num_envs), env_state, action)
-            reset_obs, reset_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
-            pick = lambda fresh, old: jnp.where(
-                truncated.reshape(truncated.shape + (1,) * (old.ndim - 1)), fresh, old)
-            carry = (jax.tree.map(pick, reset_state, next_state), pick(reset_obs, next_obs))
+            ended = jnp.any(truncated)
+            if axis_name is not None:
+                ended = jax.lax.psum(ended.astype(jnp.int32), axis_name) > 0
+            carry = jax.lax.cond(ended, reset_ended, lambda k, tr, state, o: (state, o),
+                                 k_reset, truncated, next_state, next_obs)
             record = Trajectory(
                 transitions=Transition(obs=obs, action=action, reward=reward, next_obs=next_obs,
                                        terminated=terminated),

@@ -33,14 +33,15 @@ from mfsjax import mfs, sim
 from mfsjax.actors import save_actors
 from mfsjax.env import NavigationEnv
 from mfsjax.mfs import MFS, MFSConfig
-from mfsjax.rollout import (Explorer, ExploreParams, TrainCarry, Trajectory, explore_policy,
-                            make_policy_rollout, sac_explorer)
+from mfsjax.rollout import (EpochOutputs, Explorer, ExploreParams, TrainCarry, Trajectory,
+                            explore_policy, make_policy_rollout, sac_explorer)
 from mfsjax.sac import SAC, SACConfig, UpdateMetrics, buffer_add, buffer_init, make_sac
 from mfsjax.tally import Tally, cost_record, sample_costs
 from mfsjax.validation import ConfigError, checker, is_int, is_real
 
 Array = Any
 METHODS = ("sac", "mfs", "expert")
+SEED_AXIS = "seed"  # the vmap axis of the seeds (named: the rollout's reset condition)
 EVAL_SEED = 7919  # the evaluation scenes: the same for every epoch, method and training seed
 COUNTS = ("hf_samples", "lf_samples", "lf_samples_as_authors", "puzzles_found",
           "puzzles_gated_out", "puzzles_solved", "rewinds", "retries", "plan_transitions",
@@ -142,10 +143,12 @@ def eval_policy(sac: SAC, sim_cfg: sim.SimConfig) -> Callable:
     return policy
 
 
-def make_evaluate(env: NavigationEnv, policy: Callable, episodes: int) -> Callable:
-    """evaluate(policy_params) -> EvalMetrics over the fixed evaluation scenes (EVAL_SEED)."""
+def make_evaluate(env: NavigationEnv, policy: Callable, episodes: int,
+                  axis_name: str | None = None) -> Callable:
+    """evaluate(policy_params) -> EvalMetrics over the fixed evaluation scenes (EVAL_SEED);
+    axis_name: the vmap axis it is mapped over (`make_policy_rollout`)."""
     steps = env.cfg.max_steps
-    rollout = make_policy_rollout(env, policy, steps)
+    rollout = make_policy_rollout(env, policy, steps, axis_name)
     episode_keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), episodes + 1)
 
     def evaluate(params) -> EvalMetrics:
@@ -219,9 +222,10 @@ def _rollout_seed(rollout: Callable, steps: int, carry: TrainCarry, uniform):
 
 
 def _store_seed(carry: TrainCarry, trajectory: Trajectory) -> TrainCarry:
-    """One seed's trajectory's per-vehicle transitions appended to its replay buffer."""
+    """One seed's trajectory's per-vehicle transitions appended to its replay buffer; none of
+    them when an action was not finite (trajectory.finite)."""
     rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), trajectory.transitions)
-    return carry.replace(buffer=buffer_add(carry.buffer, rows))
+    return carry.replace(buffer=buffer_add(carry.buffer, rows, valid=trajectory.finite))
 
 
 def _update_seed(sac: SAC, updates: int, carry: TrainCarry):
@@ -241,7 +245,7 @@ def _cycle_metrics_seed(episodes: float, trajectory: Trajectory) -> CycleMetrics
 def _seeded(constrain: Callable, fn: Callable, carry_out: bool = True, in_axes=0) -> Callable:
     """fn of one seed, vmapped over seeds and jitted; with carry_out its first argument and
     output are a TrainCarry, donated and constrained to the carry's sharding."""
-    batched = jax.vmap(fn, in_axes=in_axes)
+    batched = jax.vmap(fn, in_axes=in_axes, axis_name=SEED_AXIS)
     if not carry_out:
         return jax.jit(batched)
 
@@ -258,8 +262,10 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
     mfs_cfg = MFSConfig() if mfs_cfg is None else mfs_cfg
     env = NavigationEnv(sim_cfg)
     sac = make_sac(sac_cfg, env.obs_dim, env.action_dim)
-    rollout = make_policy_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle)
-    evaluate_one = make_evaluate(env, eval_policy(sac, sim_cfg), train_cfg.eval_episodes)
+    rollout = make_policy_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle,
+                                  SEED_AXIS)
+    evaluate_one = make_evaluate(env, eval_policy(sac, sim_cfg), train_cfg.eval_episodes,
+                                 SEED_AXIS)
     mesh = make_mesh(train_cfg.seeds, train_cfg.num_envs, devices)
     num_envs, n = train_cfg.num_envs, sim_cfg.n_vehicles
     mfs_rollout = _make_mfs(train_cfg, env, sac, mfs_cfg)
@@ -295,22 +301,57 @@ def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC,
 
 
 def _sac_explorer(trainer: Trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig,
-                  mfs_cfg: MFSConfig) -> Explorer:
-    return sac_explorer(trainer.rollout_chunk, train_cfg.steps_per_cycle * train_cfg.num_envs)
+                  mfs_cfg: MFSConfig, sac_cfg: SACConfig) -> Explorer:
+    epoch = _device_epoch(trainer.rollout_chunk, trainer.store_chunk, trainer.update_k,
+                          trainer.cycle_metrics, train_cfg.eval_every,
+                          train_cfg.steps_per_cycle, sac_cfg.warmup_steps,
+                          train_cfg.updates_per_cycle > 0)
+    return sac_explorer(trainer.rollout_chunk, train_cfg.steps_per_cycle * train_cfg.num_envs,
+                        epoch, train_cfg.eval_every)
+
+
+@functools.lru_cache(maxsize=16)
+def _device_epoch(rollout_chunk: Callable, store_chunk: Callable, update_k: Callable,
+                  cycle_metrics: Callable, cycles: int, steps: int, warmup_steps: int,
+                  updates: bool) -> Callable:
+    """epoch(carry) -> carry, EpochOutputs: `cycles` cycles of method sac (rollout, store,
+    updates once the warm-up is done) as one compiled lax.scan, the warm-up's random actions
+    and the update gate derived from the carry's step count, a cycle with a non-finite action
+    not stored (`_store_seed`) and a non-finite update not applied (`SAC.update`); the host
+    reads the flags once per epoch (`raise_if_nonfinite_epoch`). Cached on the trainer's
+    pieces, so that the runs of one trainer share the compiled epoch."""
+    def cycle(carry: TrainCarry, _):
+        env_steps = carry.env_steps[0]  # the same for every seed: cycle * steps
+        carry, trajectory = rollout_chunk(carry, env_steps < warmup_steps)
+        metrics = cycle_metrics(trajectory)
+        carry = store_chunk(carry, trajectory)
+        warm = env_steps + steps >= warmup_steps
+        update_metrics = None
+        if updates:
+            skipped = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
+                                   jax.eval_shape(update_k, carry)[1])
+            skipped = skipped._replace(finite=jnp.ones_like(skipped.finite))
+            carry, update_metrics = jax.lax.cond(warm, update_k, lambda c: (c, skipped), carry)
+        return carry, EpochOutputs(finite=trajectory.finite, cycle_metrics=metrics, warm=warm,
+                                   update_metrics=update_metrics)
+
+    def epoch(carry: TrainCarry):
+        return jax.lax.scan(cycle, carry, None, length=cycles)
+    return jax.jit(epoch, donate_argnums=0)
 
 
 def _mfs_explorer(trainer: Trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig,
-                  mfs_cfg: MFSConfig) -> Explorer:
+                  mfs_cfg: MFSConfig, sac_cfg: SACConfig) -> Explorer:
     return mfs.mfs_explorer(trainer.mfs, mfs.Solver(sim_cfg, mfs_cfg))
 
 
 def _expert_explorer(trainer: Trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig,
-                     mfs_cfg: MFSConfig) -> Explorer:
+                     mfs_cfg: MFSConfig, sac_cfg: SACConfig) -> Explorer:
     template = lambda: trainer.sac.networks.actor_init(jax.random.PRNGKey(0))
     return mfs.expert_explorer(trainer.mfs, mfs_cfg.expert_path, template)
 
 
-# method -> (trainer, train_cfg, sim_cfg, mfs_cfg) -> its Explorer for one train() call
+# method -> (trainer, train_cfg, sim_cfg, mfs_cfg, sac_cfg) -> its Explorer for one train() call
 EXPLORERS = {"sac": _sac_explorer, "mfs": _mfs_explorer, "expert": _expert_explorer}
 
 
@@ -320,9 +361,28 @@ def seed_keys(train_cfg: TrainConfig):
     return jnp.stack([jax.random.PRNGKey(train_cfg.seed + i) for i in range(train_cfg.seeds)])
 
 
+def raise_if_nonfinite_epoch(outputs: EpochOutputs, first_cycle: int) -> None:
+    """A device epoch's first non-finite action or update (cycle by cycle, actions first, as
+    the host loop checks them), reported as `raise_if_nonfinite_actions` and
+    `raise_if_nonfinite_updates` do; one fetch of the flags when all is finite."""
+    flags = (outputs.finite,) + (() if outputs.update_metrics is None
+                                 else (outputs.update_metrics.finite,))
+    if all(np.asarray(flag).all() for flag in flags):
+        return
+    for i in range(np.asarray(outputs.finite).shape[0]):
+        _raise_if_nonfinite_actions(outputs.finite[i], first_cycle + i)
+        if outputs.update_metrics is not None and bool(outputs.warm[i]):
+            raise_if_nonfinite_updates(jax.tree.map(lambda x: x[i], outputs.update_metrics),
+                                       first_cycle + i)
+
+
 def raise_if_nonfinite_actions(trajectory: Trajectory, cycle: int) -> None:
     """Stop before a rollout with a non-finite action is stored."""
-    finite = np.asarray(trajectory.finite)  # (S,)
+    _raise_if_nonfinite_actions(trajectory.finite, cycle)
+
+
+def _raise_if_nonfinite_actions(finite, cycle: int) -> None:
+    finite = np.asarray(finite)  # (S,)
     if not finite.all():
         raise FloatingPointError(
             f"non-finite action in the rollout of cycle {cycle} (seed index "
@@ -394,7 +454,7 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     started = time.perf_counter()
     trainer = trainer or make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
     _check_trainer(trainer, mfs_cfg)
-    explorer = EXPLORERS[train_cfg.method](trainer, train_cfg, sim_cfg, mfs_cfg)
+    explorer = EXPLORERS[train_cfg.method](trainer, train_cfg, sim_cfg, mfs_cfg, sac_cfg)
     explorer.init()
     costs = sample_costs(sim_cfg, train_cfg.c_hf_us, train_cfg.c_lf_us)
     store = CheckpointStore(run_dir, train_cfg.keep_checkpoints) if run_dir else None
@@ -456,14 +516,25 @@ def _run_epoch(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
                clock: Callable, bar):
     """Epoch `epoch` (counted from 1): its eval_every cycles, then the evaluation -> carry,
     tally, EvalMetrics, the epoch's metrics.jsonl record (clock() -> its wall time)."""
-    cycle_records, update_records = [], []
-    for cycle in range((epoch - 1) * train_cfg.eval_every, epoch * train_cfg.eval_every):
-        carry, tally, cycle_metrics, update_metrics = _run_cycle(
-            trainer, explorer, train_cfg, sac_cfg, carry, cycle, tally)
-        cycle_records.append(cycle_metrics)
-        if update_metrics is not None:
-            update_records.append(update_metrics)
-        bar.update(1)
+    first_cycle = (epoch - 1) * train_cfg.eval_every
+    if explorer.run_epoch is not None:  # the whole epoch on the device, one host wait
+        carry, tally, outputs = explorer.run_epoch(carry, tally)
+        raise_if_nonfinite_epoch(outputs, first_cycle)
+        host = jax.device_get(outputs)
+        cycles = range(train_cfg.eval_every)
+        cycle_records = [jax.tree.map(lambda x: x[i], host.cycle_metrics) for i in cycles]
+        update_records = [] if host.update_metrics is None else [
+            jax.tree.map(lambda x: x[i], host.update_metrics) for i in cycles if host.warm[i]]
+        bar.update(train_cfg.eval_every)
+    else:
+        cycle_records, update_records = [], []
+        for cycle in range(first_cycle, first_cycle + train_cfg.eval_every):
+            carry, tally, cycle_metrics, update_metrics = _run_cycle(
+                trainer, explorer, train_cfg, sac_cfg, carry, cycle, tally)
+            cycle_records.append(cycle_metrics)
+            if update_metrics is not None:
+                update_records.append(update_metrics)
+            bar.update(1)
     eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
     record = _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_records,
                            update_records, clock(), cost_record(tally, costs))

@@ -66,7 +66,8 @@ def buffer_add(buffer: ReplayBuffer, batch: Transition, valid=None) -> ReplayBuf
     """Append the m rows of batch (each field (m, ...)), overwriting the oldest when full.
 
     valid: optional (m,) bool; only those rows are stored, in order (the rest are dropped, as
-    a rewind drops transitions), and the position advances by their number.
+    a rewind drops transitions), and the position advances by their number. A () bool valid
+    stores all rows or none (a rollout with a non-finite action), at no extra cost.
     """
     m = batch.reward.shape[0]
     if m > buffer.capacity:
@@ -74,6 +75,8 @@ def buffer_add(buffer: ReplayBuffer, batch: Transition, valid=None) -> ReplayBuf
                          f"{buffer.capacity}: allowed at most capacity rows per add")
     if valid is None:
         count = jnp.int32(m)
+    elif jnp.ndim(valid) == 0:
+        count = jnp.where(valid, jnp.int32(m), jnp.int32(0))
     else:
         order = jnp.argsort(~valid, stable=True)  # valid rows first, in order
         batch = jax.tree.map(lambda x: x[order], batch)
