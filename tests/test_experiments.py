@@ -19,8 +19,7 @@ import numpy as np
 import pytest
 from hydra import compose, initialize
 
-from experiments import data_cost
-from experiments import run as runner
+from experiments import data_cost, run as runner
 from experiments.conf import register
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -239,4 +238,4 @@ def test_ablation_table_has_each_runs_own_savings(runs, capsys):
     assert set(rows) == {"sac", "mfs", "expert"}
     first = results["savings"]["mfs"]["score"][0]
     shown = "-" if first["saving"] is None else f"{first['saving']:.1%}"
-    assert f"| {shown} [" in rows["mfs"]
+    assert f" {shown} [" in rows["mfs"].split("|")[4]
