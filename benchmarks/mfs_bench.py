@@ -11,8 +11,8 @@ t_max 100. A cycle is what `mfsjax.train.train` runs: the rollout (for mfs: chun
 rewinds), storing the cycle's transitions, the updates. Both methods start from the same fresh
 actor (its own sampled actions, not the warm-up's uniform ones, so crashes are those of an
 untrained policy: the most puzzles), or with --actor from a saved trained one (the crash rate
-of a run well into training), and run their cycles alternately, so other load on the machine hurts both
-alike. Reported: mean (the table's ratio) and median seconds per cycle, and per
+of a run well into training), and run their cycles alternately, so other load on the machine
+hurts both alike. Reported: mean (the table's ratio) and median seconds per cycle, and per
 mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps, chunks,
 and where its time went. Prints a table and writes JSON (default
 benchmarks/results/mfs_bench.json). The mean is the measure at E > 1: an environment that
@@ -130,8 +130,8 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
 
 def table(rows: list[dict]) -> str:
     head = (f"{'E':>5} {'actor':>7} {'sac s/cycle':>12} {'mfs s/cycle':>12} {'ratio':>6} "
-            f"{'hf/cycle':>9} {'found':>7} {'solved':>7} {'lf/cycle':>9} {'steps':>6} {'chunks':>6} "
-            f"{'roll s':>7} {'search s':>8}")
+            f"{'hf/cycle':>9} {'found':>7} {'solved':>7} {'lf/cycle':>9} {'steps':>6} "
+            f"{'chunks':>6} {'roll s':>7} {'search s':>8}")
     lines = [head]
     for r in rows:
         lines.append(

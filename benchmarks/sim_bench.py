@@ -30,9 +30,19 @@ import jax
 
 from experiments.tables import fmt, markdown_table
 from mfsjax import sim
-from mfsjax.sim.timing import (HF_SUBSTEPS, LF, PAPER_EPISODE_SECONDS, Fidelity,
-                               episode_costs, fidelities, initial_states, make_naive_rollout,
-                               median_seconds, numpy_episode, unbatch)
+from mfsjax.sim.timing import (
+    HF_SUBSTEPS,
+    LF,
+    PAPER_EPISODE_SECONDS,
+    Fidelity,
+    episode_costs,
+    fidelities,
+    initial_states,
+    make_naive_rollout,
+    median_seconds,
+    numpy_episode,
+    unbatch,
+)
 
 N_VEHICLES = 4
 LASER_LEVELS = (0, 8, 32, 128)

@@ -47,8 +47,8 @@ import os
 import platform
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -57,8 +57,13 @@ import numpy as np
 from benchmarks.sim_bench import markdown_table, write_report
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
-from mfsjax.train import (TrainConfig, make_trainer, raise_if_nonfinite_actions,
-                          raise_if_nonfinite_updates, seed_keys)
+from mfsjax.train import (
+    TrainConfig,
+    make_trainer,
+    raise_if_nonfinite_actions,
+    raise_if_nonfinite_updates,
+    seed_keys,
+)
 
 ENV_COUNTS = (1, 64)
 TARGET_RATIO = 10.0  # at E = 1

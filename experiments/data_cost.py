@@ -233,7 +233,8 @@ def tables(results: dict) -> str:
     for method, m in results["methods"].items():
         lines.append([method, f"{m['final_score']:.1f} +- {m['final_score_std']:.1f}",
                       f"{m['final_score_unshaped']:.1f}", f"{m['hf_samples']:.0f}",
-                      f"{fmt(m['lf_samples'], '.0f')} ({fmt(m.get('lf_samples_as_authors'), '.0f')})",
+                      f"{fmt(m['lf_samples'], '.0f')} "
+                      f"({fmt(m.get('lf_samples_as_authors'), '.0f')})",
                       f"{fmt(m['puzzles_found'], '.0f')} / "
                       f"{fmt(m.get('puzzles_gated_out'), '.0f')} / "
                       f"{fmt(m['puzzles_solved'], '.0f')}",

@@ -17,8 +17,9 @@ one vectorised expansion per node (mfsjax.puzzle.lf), so LF steps per second is 
 Variants: `paper` (the default search: 6 actions, the 100-step plan horizon), `code` (the
 authors' 3 actions per vehicle and dropping the undoing child), `visited` (visited-state
 pruning), `unbounded` (no plan horizon, as in the authors' code); each changes only what it
-names. The budget t_max counts LF steps (the authors' code counted search iterations). A separate single-process timing gives ms per 2- and 3-vehicle
-puzzle at t_multi 2, t_max 100, the default search inside training.
+names. The budget t_max counts LF steps (the authors' code counted search iterations). A
+separate single-process timing gives ms per 2- and 3-vehicle puzzle at t_multi 2, t_max 100,
+the default search inside training.
 """
 
 from __future__ import annotations

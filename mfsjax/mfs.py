@@ -36,11 +36,11 @@ import multiprocessing
 import os
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,12 +50,24 @@ from flax import struct
 from mfsjax import sim
 from mfsjax.actors import load_expert
 from mfsjax.env import EnvState, NavigationEnv
-from mfsjax.puzzle import (T_H, History, PlanBuffer, PuzzleFlags, SearchConfig, detect,
-                           extract_puzzles, following, init_history, init_plans, mixed_action,
-                           record, solve_many)
+from mfsjax.puzzle import (
+    T_H,
+    History,
+    PlanBuffer,
+    PuzzleFlags,
+    SearchConfig,
+    detect,
+    extract_puzzles,
+    following,
+    init_history,
+    init_plans,
+    mixed_action,
+    record,
+    solve_many,
+)
 from mfsjax.puzzle.mixer import step_plans
+from mfsjax.rollout import ExploreParams, Explorer, TrainCarry, Trajectory
 from mfsjax.sac import SAC, Transition, buffer_add
-from mfsjax.rollout import Explorer, ExploreParams, TrainCarry, Trajectory
 from mfsjax.tally import Tally
 from mfsjax.validation import ConfigError, checker, is_int
 
@@ -99,10 +111,11 @@ class MFSConfig:
     overlap_search: let the next chunk run while the host searches; it pays where the rollout
     runs on an accelerator, but on a CPU-only machine the search takes the cores the rollout
     needs (benchmarks/mfs_bench.py at E = 1024 on 2 cores, in this process: 1.83x sac per
-    cycle with it, 1.60x without; 1.46x without and 2 workers), so it is off by default. expert_path: an actor saved by a previous run (its run
-    directory's actor.msgpack), required by method=expert; its dep vehicles then follow the
-    expert's mean action for expert_horizon steps after the rewind, or until they arrive or
-    crash (100: the longest plan a DFS with the default t_max can return).
+    cycle with it, 1.60x without; 1.46x without and 2 workers), so it is off by default.
+    expert_path: an actor saved by a previous run (its run directory's actor.msgpack), required
+    by method=expert; its dep vehicles then follow the expert's mean action for
+    expert_horizon steps after the rewind, or until they arrive or crash (100: the longest
+    plan a DFS with the default t_max can return).
     """
 
     chunk_steps: int = 0  # HF steps per chunk at most; 0: see chunk_length
@@ -161,7 +174,7 @@ class MFSConfig:
         is at most t_max steps long, and at most the search horizon and the episode."""
         return min(self.search.t_max, self.search.horizon, max_steps)
 
-    def replace(self, **changes) -> "MFSConfig":
+    def replace(self, **changes) -> MFSConfig:
         return dataclasses.replace(self, **changes)
 
 

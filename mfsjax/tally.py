@@ -30,15 +30,15 @@ class Tally(NamedTuple):
     plan_transitions: np.ndarray  # (S,) stored vehicle transitions whose action was planned
 
     @staticmethod
-    def zeros(seeds: int) -> "Tally":
+    def zeros(seeds: int) -> Tally:
         return Tally(*(np.zeros(seeds, np.int64) for _ in Tally._fields))
 
     @staticmethod
-    def from_record(record: dict) -> "Tally":
+    def from_record(record: dict) -> Tally:
         return Tally(*(np.asarray(record[f"{name}_per_seed"], np.int64)
                        for name in Tally._fields))
 
-    def add(self, **counts) -> "Tally":
+    def add(self, **counts) -> Tally:
         return self._replace(**{name: getattr(self, name) + np.asarray(value, np.int64)
                                 for name, value in counts.items()})
 

@@ -23,7 +23,7 @@ class ConfigError(ValueError):
         name = f"{owner}.{field}" if owner else field
         super().__init__(f"{name}={value!r} is invalid{context}: allowed {allowed}")
 
-    def within(self, owner: str) -> "ConfigError":
+    def within(self, owner: str) -> ConfigError:
         """The same error reported under another owner (a nested config's parent field)."""
         return ConfigError(owner, self.field, self.value, self.allowed, self.context)
 

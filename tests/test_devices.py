@@ -155,7 +155,7 @@ def test_resuming_on_another_number_of_devices_continues_as_that_mesh_would(runs
     same, carry_same = runs("sac_4_then_4")
     assert same["scores"] == whole["4"][0]["scores"]
     assert_same_carry(carry_same, whole["4"][1])
-    for name, then in (("sac_4_then_1", "1"), ("sac_1_then_4", "4")):
+    for name in ("sac_4_then_1", "sac_1_then_4"):
         resumed, carry_resumed = runs(name)
         for label in ("1", "4"):
             assert resumed["hf_samples"] == whole[label][0]["hf_samples"], name

@@ -13,9 +13,21 @@ import pytest
 from hypothesis import assume, given, settings, strategies as st
 
 from mfsjax import sim
-from mfsjax.puzzle import (ACTIONS, INVERSE, SearchConfig, action_index, child_state,
-                           combined_actions, combined_order, crashes, expand, preference_queue,
-                           prior_action, solve, solve_many)
+from mfsjax.puzzle import (
+    ACTIONS,
+    INVERSE,
+    SearchConfig,
+    action_index,
+    child_state,
+    combined_actions,
+    combined_order,
+    crashes,
+    expand,
+    preference_queue,
+    prior_action,
+    solve,
+    solve_many,
+)
 from mfsjax.puzzle.search import FRONTIER_MIN, _parse, _solve_generators
 from mfsjax.sim import SimConfig
 
@@ -51,7 +63,8 @@ def replay_plan(plan, pose, target, cfg):
 def random_scenes(n, count, seed=0, scene=sim.reset):
     cfg = lf(n)
     make = jax.jit(scene, static_argnums=1)
-    return [sim.to_numpy(make(key, cfg)) for key in jax.random.split(jax.random.PRNGKey(seed), count)]
+    keys = jax.random.split(jax.random.PRNGKey(seed), count)
+    return [sim.to_numpy(make(key, cfg)) for key in keys]
 
 
 # Figure 5 regions, vehicle at the origin heading +x: (target x, y) -> (speed, steer)

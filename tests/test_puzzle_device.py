@@ -9,8 +9,18 @@ import numpy as np
 import pytest
 
 from mfsjax import sim
-from mfsjax.puzzle import (detect, extract_puzzles, following, init_history, init_plans,
-                           install_plans, mixed_action, record, solve, step_plans)
+from mfsjax.puzzle import (
+    detect,
+    extract_puzzles,
+    following,
+    init_history,
+    init_plans,
+    install_plans,
+    mixed_action,
+    record,
+    solve,
+    step_plans,
+)
 from mfsjax.puzzle.detector import LINK_TOLERANCE
 from mfsjax.sim import SimConfig
 

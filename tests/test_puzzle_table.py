@@ -4,7 +4,6 @@ import json
 
 import pytest
 from hydra import compose, initialize
-from omegaconf import OmegaConf
 
 from experiments import dfs_table
 from experiments.conf import register

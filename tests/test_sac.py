@@ -8,13 +8,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
-from mfsjax.sac import (SACConfig, Transition, buffer_add, buffer_init, buffer_sample, make_sac,
-                        polyak, sample_action, squashed_log_prob)
-from mfsjax.train import TrainConfig, check_compatible, raise_if_nonfinite_updates
+from mfsjax.sac import (
+    SACConfig,
+    Transition,
+    buffer_add,
+    buffer_init,
+    buffer_sample,
+    make_sac,
+    polyak,
+    sample_action,
+    squashed_log_prob,
+)
 from mfsjax.sim import SimConfig
+from mfsjax.train import TrainConfig, check_compatible, raise_if_nonfinite_updates
 
 OBS = 6
 CFG = SACConfig(hidden=(16, 16), batch_size=8, buffer_size=64)

@@ -14,6 +14,7 @@ from mfsjax import sim
 from mfsjax.sim import SimConfig
 
 CFG = SimConfig()
+ONE = CFG.replace(n_vehicles=1)  # one vehicle
 R = CFG.vehicle_radius
 jit_step = jax.jit(sim.step, static_argnames="cfg")
 jit_lidar = jax.jit(sim.lidar, static_argnames="cfg")
@@ -114,7 +115,7 @@ class TestLidar:
 
 
 class TestDynamics:
-    def one(self, action, theta=0.4, cfg=CFG.replace(n_vehicles=1)):
+    def one(self, action, theta=0.4, cfg=ONE):
         state = sim.make_state([[0.0, 0.0, theta]], [[5.0, 5.0]], cfg)
         return jit_step(state, jnp.asarray([action], jnp.float32), cfg)
 
@@ -218,8 +219,8 @@ class TestObservation:
         assert np.abs(obs).max() <= 1.5
 
     def test_target_in_own_frame(self):
-        state = scene([[1.0, 1.0, math.pi / 2]], targets=[[1.0, 2.0]], cfg=CFG.replace(n_vehicles=1))
-        obs = jit_observe(state, CFG.replace(n_vehicles=1))
+        state = scene([[1.0, 1.0, math.pi / 2]], targets=[[1.0, 2.0]], cfg=ONE)
+        obs = jit_observe(state, ONE)
         np.testing.assert_allclose(obs[0, :2], [1.0 / 4.0, 0.0], atol=1e-6)
 
 

@@ -26,8 +26,9 @@ TRAIN = TrainConfig(seeds=2, cycles=6, eval_every=2, steps_per_cycle=20, updates
                     eval_episodes=2, num_envs=2, checkpoint_every=1)
 OVERRIDES = [  # TRAIN, SIM and SAC_CFG as runner overrides
     "seeds=2", "sim.n_vehicles=2", "sim.n_laser=8", "sim.substeps=2", "sim.max_steps=20",
-    "agent.hidden=[32,32]", "agent.batch_size=32", "agent.buffer_size=1000", "agent.warmup_steps=20", "train.cycles=6",
-    "train.eval_every=2", "train.steps_per_cycle=20", "train.updates_per_cycle=4",
+    "agent.hidden=[32,32]", "agent.batch_size=32", "agent.buffer_size=1000",
+    "agent.warmup_steps=20", "train.cycles=6", "train.eval_every=2", "train.steps_per_cycle=20",
+    "train.updates_per_cycle=4",
     "train.eval_episodes=2", "train.num_envs=2", "train.checkpoint_every=1"]
 FOUR_DEVICES = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
                 "JAX_PLATFORMS": "cpu"}
@@ -154,6 +155,39 @@ def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer):
         return trainer.store_chunk(carry, chunk._replace(transitions=transitions))
     with pytest.raises(FloatingPointError, match=r"update step 0 \(cycle 0, seed index 0\)"):
         train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer._replace(store_chunk=store_nan))
+
+
+def test_nonfinite_action_is_not_stored_and_stops_the_run_with_its_cycle(trainer):
+    """Seed index 1's actions in cycle 1 made NaN inside the device epoch: the run stops at
+    the epoch's end naming that cycle and seed; a rollout flagged non-finite is not stored."""
+    def rollout_nan(carry, uniform):
+        bad = (carry.env_steps == TRAIN.steps_per_cycle) & (jnp.arange(TRAIN.seeds) == 1)
+        carry, chunk = trainer.rollout_chunk(carry, uniform)
+        action = jnp.where(bad[:, None, None, None, None], jnp.nan, chunk.transitions.action)
+        return carry, chunk._replace(transitions=chunk.transitions._replace(action=action),
+                                     finite=chunk.finite & ~bad)
+    with pytest.raises(FloatingPointError, match=r"non-finite action in the rollout of cycle 1 "
+                       r"\(seed index 1\); its transitions were not stored"):
+        train(TRAIN, SIM, SAC_CFG, progress=False,
+              trainer=trainer._replace(rollout_chunk=rollout_nan))
+    carry, chunk = trainer.rollout_chunk(trainer.init(seed_keys(TRAIN)), jnp.asarray(True))
+    stored = trainer.store_chunk(carry, chunk._replace(finite=jnp.array([True, False])))
+    rows = TRAIN.steps_per_cycle * TRAIN.num_envs * SIM.n_vehicles
+    assert np.asarray(stored.buffer.size).tolist() == [rows, 0]
+    assert np.asarray(stored.buffer.position).tolist() == [rows, 0]
+
+
+def test_the_device_epoch_equals_the_host_loop_of_cycles(trainer, reference, monkeypatch):
+    """Method sac without its run_epoch (the host loop mfs and expert use, one call per piece
+    and cycle) trains to the same bits as the device epoch."""
+    from mfsjax import train as train_module
+    from mfsjax.rollout import sac_explorer
+    monkeypatch.setitem(train_module.EXPLORERS, "sac", lambda trainer, train_cfg, *_: sac_explorer(
+        trainer.rollout_chunk, train_cfg.steps_per_cycle * train_cfg.num_envs))
+    results, carry, _ = reference
+    looped, carry_looped = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer)
+    assert looped["scores"] == results["scores"]
+    same_tree(carry_looped, carry)
 
 
 @pytest.mark.slow

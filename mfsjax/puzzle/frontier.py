@@ -393,9 +393,9 @@ def _plans(sizes, status, stack, top, action, lf_steps, expanded, deepest, t_mul
     where = np.full(len(sizes), -1)
     where[solved] = np.arange(solved.size)
     plans = []
-    for b, (n, depth, spent, count, deep, at) in enumerate(zip(
+    for n, depth, spent, count, deep, at in zip(
             sizes.tolist(), top.tolist(), lf_steps.tolist(), expanded.tolist(),
-            deepest.tolist(), where.tolist())):
+            deepest.tolist(), where.tolist()):
         if at >= 0:
             plans.append((True, moves[at, :depth * t_multi, :n], spent, count, depth))
         else:

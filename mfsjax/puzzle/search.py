@@ -23,7 +23,6 @@ from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand_many
 from mfsjax.sim.config import SimConfig
 from mfsjax.validation import checker
 
-
 _check = checker("SearchConfig")
 # below this many puzzles the generators are faster (a frontier round is ~150 NumPy calls):
 # CPU ms per puzzle on the loaded 2-core CPU, generators vs frontier, 2.2 vs 3.4 for one
@@ -37,10 +36,11 @@ class SearchConfig:
 
     horizon: the longest plan in MDP steps (a node at depth d has children only while
     (d + 1) * t_multi <= horizon); 100 is the paper preset's episode length, which a plan
-    must fit in; None is unbounded, as in the authors' code. n_actions 6 = {forward, backward} x {left, straight,
-    right} (Figure 5); 3 = the authors' code, the prior and the two other steering choices at
-    its speed sign. drop_undo: skip the child that exactly retraces its parent's move (every
-    vehicle reverses its speed under the same lock), as the authors' code does.
+    must fit in; None is unbounded, as in the authors' code. n_actions 6 = {forward,
+    backward} x {left, straight, right} (Figure 5); 3 = the authors' code, the prior and the
+    two other steering choices at its speed sign. drop_undo: skip the child that exactly
+    retraces its parent's move (every vehicle reverses its speed under the same lock), as the
+    authors' code does.
     prune_visited: skip a child whose state (each vehicle's pose on a grid of visited_grid
     metres and radians, and which vehicles are parked) was reached before. margin: see
     `mfsjax.puzzle.lf.expand`. record: keep every tried child in Plan.trace, for drawing.

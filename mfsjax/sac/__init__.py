@@ -5,8 +5,13 @@ from mfsjax.sac.agent import SAC, AgentState, UpdateMetrics, make_sac, polyak
 from mfsjax.sac.config import SACConfig
 from mfsjax.sac.losses import Losses, make_losses
 from mfsjax.sac.networks import Networks, make_networks, sample_action, squashed_log_prob
-from mfsjax.sac.replay_buffer import (ReplayBuffer, Transition, buffer_add, buffer_init,
-                                      buffer_sample)
+from mfsjax.sac.replay_buffer import (
+    ReplayBuffer,
+    Transition,
+    buffer_add,
+    buffer_init,
+    buffer_sample,
+)
 
 __all__ = [
     "SAC", "AgentState", "Losses", "Networks", "ReplayBuffer", "SACConfig", "Transition",

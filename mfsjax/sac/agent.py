@@ -6,7 +6,8 @@ flagged in the metrics, so the host can report the update step where it happened
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp

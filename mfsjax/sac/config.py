@@ -7,7 +7,6 @@ from dataclasses import dataclass
 
 from mfsjax.validation import checker, is_int, is_real
 
-
 _check = checker("SACConfig")
 
 
@@ -62,5 +61,5 @@ class SACConfig:
                  "log_std_max", self.log_std_max, f"a finite number > log_std_min "
                  f"({self.log_std_min})")
 
-    def replace(self, **changes) -> "SACConfig":
+    def replace(self, **changes) -> SACConfig:
         return dataclasses.replace(self, **changes)

@@ -6,7 +6,8 @@ MLPs over (observation, action) with separate parameters, evaluated together by 
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax

@@ -7,8 +7,14 @@ vmap-able over environments and scan-able over time. `numpy_sim` is the host twi
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.dynamics import collisions, step, wrap_angle
 from mfsjax.sim.laser import lidar, observe, ray_angles
-from mfsjax.sim.numpy_sim import (np_lidar, np_make_state, np_naive_policy, np_observe, np_step,
-                                  to_numpy)
+from mfsjax.sim.numpy_sim import (
+    np_lidar,
+    np_make_state,
+    np_naive_policy,
+    np_observe,
+    np_step,
+    to_numpy,
+)
 from mfsjax.sim.policy import naive_policy, target_in_vehicle_frame
 from mfsjax.sim.scenes import crossing_scene, head_on_scene, make_state, place_points, reset
 from mfsjax.sim.state import SimState, StepInfo
@@ -16,6 +22,6 @@ from mfsjax.sim.state import SimState, StepInfo
 __all__ = [
     "SimConfig", "SimState", "StepInfo", "collisions", "crossing_scene", "head_on_scene",
     "lidar", "make_state", "naive_policy", "np_lidar", "np_make_state", "np_naive_policy",
-    "np_observe", "np_step", "observe", "place_points", "ray_angles", "reset", "step", "target_in_vehicle_frame",
-    "to_numpy", "wrap_angle",
+    "np_observe", "np_step", "observe", "place_points", "ray_angles", "reset", "step",
+    "target_in_vehicle_frame", "to_numpy", "wrap_angle",
 ]

@@ -77,13 +77,13 @@ class SimConfig:
         """Radius of the full-lock circle: wheelbase / tan(max_steer)."""
         return self.wheelbase / math.tan(self.max_steer)
 
-    def replace(self, **changes) -> "SimConfig":
+    def replace(self, **changes) -> SimConfig:
         return dataclasses.replace(self, **changes)
 
-    def hf(self) -> "SimConfig":
+    def hf(self) -> SimConfig:
         """The high-fidelity level of this scene setting: 128 rays, 10 sub-steps."""
         return self.replace(n_laser=128, substeps=10)
 
-    def lf(self) -> "SimConfig":
+    def lf(self) -> SimConfig:
         """The low-fidelity level the search uses: no laser, one sub-step."""
         return self.replace(n_laser=0, substeps=1)
