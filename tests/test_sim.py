@@ -327,3 +327,23 @@ class TestConfig:
     def test_make_state_shape_error(self):
         with pytest.raises(ValueError, match="pose has shape"):
             sim.make_state(np.zeros((3, 3)), np.zeros((3, 2)), CFG)
+
+
+@pytest.mark.parametrize("n_laser", [0, 8])
+def test_the_range_observation_is_the_proximity_one_in_metres(n_laser):
+    """observation=range: the target in metres and the ranges in metres (laser_range where
+    nothing is seen), the same readings as the proximity layout, 1 - range / laser_range."""
+    proximity = SimConfig(n_vehicles=4, n_laser=n_laser, obs_laser_dim=8)
+    metres = proximity.replace(observation="range")
+    state = sim.reset(jax.random.PRNGKey(11), proximity)
+    near, far = np.asarray(sim.observe(state, proximity)), np.asarray(sim.observe(state, metres))
+    np.testing.assert_allclose(far[..., :2], near[..., :2] * 2 * proximity.arena_half_size,
+                               rtol=1e-6)
+    np.testing.assert_allclose(far[..., 2:], (1 - near[..., 2:]) * proximity.laser_range,
+                               atol=1e-5)
+    np.testing.assert_allclose(far, sim.np_observe(jax.tree.map(np.asarray, state), metres),
+                               atol=1e-5)
+    if n_laser == 0:
+        assert (far[..., 2:] == proximity.laser_range).all()
+    else:
+        assert (far[..., 2:] < proximity.laser_range).any()  # something is seen
