@@ -8,7 +8,8 @@ The acting policy is any `policy(params, obs, env_state, key) -> action`.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp

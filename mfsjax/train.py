@@ -20,9 +20,10 @@ import functools
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,8 +34,16 @@ from mfsjax import mfs, sim
 from mfsjax.actors import save_actors
 from mfsjax.env import NavigationEnv
 from mfsjax.mfs import MFS, MFSConfig
-from mfsjax.rollout import (EpochOutputs, Explorer, ExploreParams, TrainCarry, Trajectory,
-                            explore_policy, make_policy_rollout, sac_explorer)
+from mfsjax.rollout import (
+    EpochOutputs,
+    ExploreParams,
+    Explorer,
+    TrainCarry,
+    Trajectory,
+    explore_policy,
+    make_policy_rollout,
+    sac_explorer,
+)
 from mfsjax.sac import SAC, SACConfig, UpdateMetrics, buffer_add, buffer_init, make_sac
 from mfsjax.tally import Tally, cost_record, sample_costs
 from mfsjax.validation import ConfigError, checker, is_int, is_real
@@ -93,7 +102,7 @@ class TrainConfig:
     def epochs(self) -> int:
         return self.cycles // self.eval_every
 
-    def replace(self, **changes) -> "TrainConfig":
+    def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
 
 
