@@ -62,15 +62,11 @@ class NoAgent:
     actor_params: jax.Array  # () unused: the planted rollout's policy has no parameters
 
 
-@pytest.fixture(scope="module")
-def planted():
-    """One cycle of one environment from the planted scene, crash transitions kept, each
-    chunk's puzzles decided before the next chunk (the other tests overlap the two)."""
+def planted_cycle(cfg: MFSConfig):
+    """One cycle of one environment from the planted scene under cfg, with the naive policy
+    towards the planted targets. -> carry, the cycle's trajectory (seed axis dropped), tally."""
     env = NavigationEnv(HF)
-    rollout = make_mfs(env, to_first_target,
-                       MFSConfig(keep_crash_transitions=True, overlap_search=False,
-                                 search=SearchConfig(),
-                                 search_decay=0.0), num_envs=1)
+    rollout = make_mfs(env, to_first_target, cfg, num_envs=1)
     batch = lambda x: jnp.asarray(x)[None, None]
     carry = TrainCarry(  # one seed, one environment
         agent=NoAgent(jnp.zeros(1)),
@@ -79,9 +75,19 @@ def planted():
         obs=batch(sim.observe(PLANT, HF)), key=jax.random.PRNGKey(0)[None],
         env_steps=jnp.zeros(1, jnp.int32))
     carry = carry.replace(explore=rollout.init(carry))
-    carry, chunk, tally = run_cycle(rollout, Solver(HF, rollout.mfs_cfg), carry, 0,
-                                    jnp.asarray(False), None, Tally.zeros(1))
-    return carry, carry.explore, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
+    carry, chunk, tally = run_cycle(rollout, Solver(HF, cfg), carry, 0, jnp.asarray(False),
+                                    None, Tally.zeros(1))
+    return carry, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
+
+
+@pytest.fixture(scope="module")
+def planted():
+    """One cycle of the planted scene, crash transitions kept, each chunk's puzzles decided
+    before the next chunk (the other tests overlap the two)."""
+    carry, chunk, tally = planted_cycle(MFSConfig(
+        keep_crash_transitions=True, overlap_search=False, search=SearchConfig(),
+        search_decay=0.0))
+    return carry, carry.explore, chunk, tally
 
 
 def test_a_planted_puzzle_is_detected_rewound_solved_and_both_vehicles_arrive(planted):

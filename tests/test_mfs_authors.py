@@ -12,14 +12,12 @@ from hydra import compose, initialize
 
 from experiments.conf import MFS_PRESETS, register, to_dataclass
 from mfsjax import mfs, sim
-from mfsjax.env import EnvState, NavigationEnv
-from mfsjax.mfs import MFSConfig, Solver, make_mfs, run_cycle
+from mfsjax.mfs import MFSConfig, Solver, run_cycle
 from mfsjax.puzzle import SearchConfig, solve
-from mfsjax.rollout import TrainCarry
-from mfsjax.sac import SACConfig, buffer_init
+from mfsjax.sac import SACConfig
 from mfsjax.tally import Tally
 from mfsjax.train import TrainConfig, make_trainer, seed_keys, train
-from tests.test_mfs import HF, PLANT, T_PLANT, NoAgent, naive_hf_run, to_first_target
+from tests.test_mfs import HF, PLANT, T_PLANT, naive_hf_run, planted_cycle
 
 SIM2 = sim.SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20,
                       arena_half_size=1.0)  # no walls, a small arena: crashes are frequent
@@ -78,23 +76,6 @@ def test_a_closed_gate_stores_every_crash_and_counts_it_gated_out(closed_gate):
         assert (chunk.transitions.reward[crashed].min(axis=-1) <= SIM2.r_crash + 1).all()
         gated += crash_steps
     assert gated > 0
-
-
-def planted_cycle(cfg: MFSConfig):
-    """One cycle of the planted scene (test_mfs) under cfg."""
-    env = NavigationEnv(HF)
-    rollout = make_mfs(env, to_first_target, cfg, num_envs=1)
-    batch = lambda x: jnp.asarray(x)[None, None]
-    carry = TrainCarry(
-        agent=NoAgent(jnp.zeros(1)),
-        buffer=jax.tree.map(lambda x: x[None], buffer_init(100, env.obs_dim, 2)),
-        env_state=EnvState(sim=jax.tree.map(batch, PLANT), t=batch(0)),
-        obs=batch(sim.observe(PLANT, HF)), key=jax.random.PRNGKey(0)[None],
-        env_steps=jnp.zeros(1, jnp.int32))
-    carry = carry.replace(explore=rollout.init(carry))
-    carry, chunk, tally = run_cycle(rollout, Solver(HF, cfg), carry, 0, jnp.asarray(False),
-                                    None, tally=Tally.zeros(1))
-    return carry, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
 
 
 def test_retry_goes_one_step_back_and_its_mark_is_spent_once():
