@@ -30,7 +30,9 @@ OVERRIDES = [  # TRAIN, SIM and SAC_CFG as runner overrides
     "agent.warmup_steps=20", "train.cycles=6", "train.eval_every=2", "train.steps_per_cycle=20",
     "train.updates_per_cycle=4",
     "train.eval_episodes=2", "train.num_envs=2", "train.checkpoint_every=1"]
-FOUR_DEVICES = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+# the session's XLA_FLAGS (conftest) kept: the reference run in this process compiles with them
+FOUR_DEVICES = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
+                + " --xla_force_host_platform_device_count=4",
                 "JAX_PLATFORMS": "cpu"}
 
 
