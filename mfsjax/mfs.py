@@ -110,8 +110,7 @@ class MFSConfig:
     (the authors' code) instead of handing back to the policy when it arrives or crashes.
     overlap_search: let the next chunk run while the host searches; it pays where the rollout
     runs on an accelerator, but on a CPU-only machine the search takes the cores the rollout
-    needs (benchmarks/mfs_bench.py at E = 1024 on 2 cores, in this process: 1.83x sac per
-    cycle with it, 1.60x without; 1.46x without and 2 workers), so it is off by default.
+    needs, so it is off by default (docs/performance.md has the timings).
     expert_path: an actor saved by a previous run (its run directory's actor.msgpack), required
     by method=expert; its dep vehicles then follow the expert's mean action for
     expert_horizon steps after the rewind, or until they arrive or crash (100: the longest

@@ -483,7 +483,7 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
             carry, tally, eval_metrics, record = _run_epoch(trainer, explorer, train_cfg, sac_cfg,
                                                             carry, epoch, tally, costs, clock, bar)
             history.append(record)
-            _report_epoch(bar, record, train_cfg.method, run_dir)
+            _report_epoch(bar, record, run_dir)
             if store and _checkpoint_due(train_cfg, epoch, last_epoch):
                 store.save(epoch, carry, {**meta, "epoch": epoch, "history": history})
     finally:
@@ -569,12 +569,12 @@ def _run_cycle(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
     return carry, tally, cycle_metrics, update_metrics
 
 
-def _report_epoch(bar, record: dict, method: str, run_dir: Path | None) -> None:
-    """The epoch's score (and mfs's solved puzzles) on the progress bar, its record appended
-    to metrics.jsonl."""
+def _report_epoch(bar, record: dict, run_dir: Path | None) -> None:
+    """The epoch's score (and, where a search ran, the puzzles solved) on the progress bar,
+    its record appended to metrics.jsonl."""
     bar.set_postfix(score=f"{record['score_mean']:.1f}", **(
         {"solved": f"{record['puzzles_solved']}/{record['puzzles_found']}"}
-        if method == "mfs" else {}))
+        if record["lf_samples"] else {}))
     if run_dir:
         _append_metrics(run_dir / "metrics.jsonl", record)
 

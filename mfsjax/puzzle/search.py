@@ -24,9 +24,8 @@ from mfsjax.sim.config import SimConfig
 from mfsjax.validation import checker
 
 _check = checker("SearchConfig")
-# below this many puzzles the generators are faster (a frontier round is ~150 NumPy calls):
-# CPU ms per puzzle on the loaded 2-core CPU, generators vs frontier, 2.2 vs 3.4 for one
-# puzzle alone, 1.07 vs 1.13 in batches of 8, 0.81 vs 0.66 in batches of 16
+# below this many puzzles the generators are faster: a frontier round costs a fixed ~150 NumPy
+# calls (docs/performance.md, the batched search)
 FRONTIER_MIN = 10
 
 
