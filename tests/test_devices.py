@@ -83,8 +83,9 @@ def worker(out: Path) -> None:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("devices")
-    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
-           + " --xla_force_host_platform_device_count=4",
+    # XLA's default code generation: with the session's fast-compile flags the one-device and
+    # sharded rollouts round differently
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
            "JAX_PLATFORMS": "cpu"}
     done = subprocess.run([sys.executable, str(Path(__file__)), str(out)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=1200)
