@@ -72,19 +72,9 @@ def capture_puzzles(num_envs: int, cycles: int, seed: int) -> tuple[list, list[i
     to the solver, in order."""
     from experiments import crash_puzzles  # the trainer, only when capturing
 
-    batches = []
-
-    class Recording(crash_puzzles.RecordingSolver):
-        def solve(self, puzzles):
-            batches.append(len(puzzles))
-            return super().solve(puzzles)
-
-    saved, crash_puzzles.RecordingSolver = crash_puzzles.RecordingSolver, Recording
-    try:
-        records = crash_puzzles.capture(SimConfig(), "", num_envs, cycles, seed)
-    finally:
-        crash_puzzles.RecordingSolver = saved
-    return [(p.pose, p.target, np.reshape(p.others, (-1, 2))) for p in records], batches
+    batches = crash_puzzles.capture(SimConfig(), "", num_envs, cycles, seed)
+    return ([(p.pose, p.target, np.reshape(p.others, (-1, 2))) for batch in batches
+             for p in batch], [len(batch) for batch in batches])
 
 
 def _key(plan) -> tuple:

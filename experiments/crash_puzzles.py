@@ -49,20 +49,21 @@ class Config(ExperimentConfig):
 
 
 class RecordingSolver(mfs.Solver):
-    """A Solver that keeps every puzzle it is given."""
+    """A Solver that keeps every batch of puzzles it is given, in order."""
 
     def __init__(self, sim_cfg: SimConfig, mfs_cfg: mfs.MFSConfig):
         super().__init__(sim_cfg, mfs_cfg)
-        self.seen = []
+        self.batches = []
 
     def solve(self, puzzles) -> list:
-        self.seen.extend(puzzles)
+        self.batches.append(list(puzzles))
         return super().solve(puzzles)
 
 
 def capture(sim_cfg: SimConfig, actor: str, num_envs: int, cycles: int, seed: int) -> list:
     """The puzzles of `cycles` mfs cycles of E environments under `actor` (every crash
-    searched with the paper's search, so the rollout is the one MFS trains on)."""
+    searched with the paper's search, so the rollout is the one MFS trains on), as the
+    batches the rollout's chunks handed to the solver."""
     mfs_cfg = mfs.MFSConfig(search_decay=0.0)
     sac_cfg = SACConfig(buffer_size=max(100_000, sim_cfg.max_steps * num_envs
                                         * sim_cfg.n_vehicles))
@@ -82,7 +83,7 @@ def capture(sim_cfg: SimConfig, actor: str, num_envs: int, cycles: int, seed: in
                                             jnp.asarray(False), None, tally)
     finally:
         solver.close()
-    return solver.seen
+    return solver.batches
 
 
 def measure(puzzles: list, sim_cfg: SimConfig, options: dict, frozen: bool, t_max: int,
@@ -109,7 +110,8 @@ def run(cfg, run_dir: Path) -> dict:
     sim_cfg = to_dataclass(SimConfig, cfg.sim)
     rows = []
     for actor in exp.actors:
-        puzzles = capture(sim_cfg, actor, exp.num_envs, exp.cycles, cfg.seed)
+        puzzles = [p for batch in capture(sim_cfg, actor, exp.num_envs, exp.cycles, cfg.seed)
+                   for p in batch]
         sizes = np.bincount([len(p.dep) for p in puzzles], minlength=sim_cfg.n_vehicles + 1)
         for (label, options), frozen in itertools.product(OPTIONS.items(), (False, True)):
             rows.append({"actor": actor or "fresh", "options": label, **options,
