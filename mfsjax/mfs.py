@@ -73,6 +73,7 @@ from mfsjax.validation import ConfigError, checker, is_int
 
 Array = Any
 SEARCH_WINDOWS = ("crash", "start")
+SEARCH_FADES = ("cycle", "reaches")
 FAILED_SEARCH = ("stand", "retry")
 LF_NEIGHBOURS = ("absent", "frozen")
 
@@ -99,8 +100,12 @@ class MFSConfig:
     one fewer with overlap_search, whose rollout keeps a CPU busy; 0 or 1: in this process).
     search_decay: the search gate of the authors' code; a crash the window allows starts a
     search with probability exp(-search_decay * cycle / cycles), else it stands as an
-    ordinary crash (0: every crash is searched). search_window: which crashes a window
-    covers: "crash", those up to the rewound crash's step; "start", those at steps t with
+    ordinary crash (0: every crash is searched). search_fade: what the gate fades over;
+    "cycle", training's progress in cycles as above; "reaches", the policy's measured
+    progress, p = exp(-search_decay * reached), reached being the share of vehicles that
+    reached their target in the stored episodes (a moving average over about 10 cycles),
+    so the search stays while the policy still fails to arrive. search_window: which crashes
+    a window covers: "crash", those up to the rewound crash's step; "start", those at steps t with
     t - t_h - 1 <= the last search's t_start (-1 at an episode's start), as the authors'
     code. failed_search: "stand", the crash of a failed search stands; "retry", it is dropped,
     every vehicle goes back one step and draws a fresh action, and the crashed vehicles are
@@ -123,6 +128,7 @@ class MFSConfig:
     search_once_per_window: bool = True
     run_ahead: int = 1  # episodes an environment may work ahead of the cycle's (0: it waits)
     search_decay: float = 11.513  # p = 0.1 at 20% of training, 1e-5 at the end
+    search_fade: str = "cycle"
     search_window: str = "crash"
     failed_search: str = "stand"
     lf_neighbours: str = "absent"
@@ -139,7 +145,7 @@ class MFSConfig:
                           ("parallel_min", 1), ("expert_horizon", 1)):
             value = getattr(self, name)
             _check(is_int(value) and value >= low, name, value, f"an int >= {low}")
-        for name, allowed in (("search_window", SEARCH_WINDOWS),
+        for name, allowed in (("search_fade", SEARCH_FADES), ("search_window", SEARCH_WINDOWS),
                               ("failed_search", FAILED_SEARCH), ("lf_neighbours", LF_NEIGHBOURS)):
             value = getattr(self, name)
             _check(value in allowed, name, value, f"one of {allowed}")
@@ -230,6 +236,8 @@ class MFSState:
     plans_before: tuple  # ((E, n) step, (E, n) active) of the plans before the paused step
     hf_steps: Array  # () int32 HF steps simulated since the last finish, rewound ones included
     gated_out: Array  # () int32 crash components the gate let stand since the last finish
+    reached: Array  # () float32 moving average of the share of vehicles that reached their
+    #   target in a stored episode (search_fade="reaches")
     finite: Array  # () bool every action so far was finite
 
 
@@ -254,15 +262,18 @@ def _pick(mask, new, old):
         lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
-def search_probability(search_decay: float, cycle, cycles: int):
-    """The search gate's probability at a training cycle: exp(-search_decay * cycle / cycles)."""
-    return jnp.exp(-search_decay * jnp.asarray(cycle, jnp.float32) / cycles)
+REACHED_AVERAGE = 0.9  # the weight of the past in MFSState.reached, per cycle
 
 
-def search_gate(key, cycle, cycles: int, search_decay: float, num_envs: int):
+def search_probability(search_decay: float, progress):
+    """The search gate's probability at a training progress in [0, 1] (a share of the cycles,
+    or of vehicles reaching their targets): exp(-search_decay * progress)."""
+    return jnp.exp(-search_decay * jnp.asarray(progress, jnp.float32))
+
+
+def search_gate(key, probability, num_envs: int):
     """(E,) bool: which environments may start a search this step (a uniform draw each)."""
-    draw = jax.random.uniform(key, (num_envs,))
-    return draw < search_probability(search_decay, cycle, cycles)
+    return jax.random.uniform(key, (num_envs,)) < probability
 
 
 class RolloutSpec(NamedTuple):
@@ -348,7 +359,7 @@ def init_state(spec: RolloutSpec, carry: TrainCarry) -> MFSState:
         window_end=jnp.full((E,), spec.window_open, jnp.int32),
         marked=jnp.zeros((E, n), bool), paused=jnp.zeros(E, bool), puzzle=puzzle,
         plans_before=no_plan_step, hf_steps=jnp.int32(0), gated_out=jnp.int32(0),
-        finite=jnp.bool_(True))
+        reached=jnp.float32(0), finite=jnp.bool_(True))
 
 
 def _status(spec: RolloutSpec, state: MFSState, env_state: EnvState, cycle, last_episode):
@@ -447,8 +458,11 @@ def _detect_searches(spec: RolloutSpec, state: MFSState, history: History, info,
     candidate = candidate & running
     search = candidate
     if cfg.search_decay > 0:
-        search = candidate & search_gate(jax.random.fold_in(k_step, 1), cycle, spec.cycles,
-                                         cfg.search_decay, spec.num_envs)
+        progress = (state.reached if cfg.search_fade == "reaches"
+                    else jnp.asarray(cycle, jnp.float32) / spec.cycles)
+        search = candidate & search_gate(jax.random.fold_in(k_step, 1),
+                                         search_probability(cfg.search_decay, progress),
+                                         spec.num_envs)
     return _Found(flags, crashed, candidate, search)
 
 
@@ -543,7 +557,10 @@ def finish(spec: RolloutSpec, carry: TrainCarry, cycle):
                             arrived=ep.arrived, shaping=ep.shaping, truncated=t == T - 1,
                             finite=state.finite)
     counts = (state.hf_steps, jnp.sum(ep.from_plan, dtype=jnp.int32), state.gated_out)
-    state = state.replace(hf_steps=jnp.int32(0), gated_out=jnp.int32(0))
+    reached = jnp.mean(jnp.any(ep.arrived, axis=0))  # vehicles that arrived at least once
+    state = state.replace(hf_steps=jnp.int32(0), gated_out=jnp.int32(0),
+                          reached=REACHED_AVERAGE * state.reached
+                          + (1 - REACHED_AVERAGE) * reached)
     return carry.replace(env_steps=carry.env_steps + T, explore=state), trajectory, counts
 
 

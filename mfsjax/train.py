@@ -641,11 +641,12 @@ def _config_record(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACC
 def _resume_settings(config: dict) -> dict:
     """The settings a resumed run must share (how long and how often to save may change, but
     not the cycles with a search gate, which fades over them)."""
-    gated = config.get("mfs", {}).get("search_decay", 0) > 0
+    mfs_cfg = config.get("mfs", {})
+    gated = mfs_cfg.get("search_decay", 0) > 0 and mfs_cfg.get("search_fade", "cycle") == "cycle"
     free = ("checkpoint_every", "keep_checkpoints") + (() if gated else ("cycles",))
     train = {k: v for k, v in config["train"].items() if k not in free}
     speed = ("workers", "parallel_min")  # how the searches run, not what they find
-    mfs = {k: v for k, v in config.get("mfs", {}).items() if k not in speed}
+    mfs = {k: v for k, v in mfs_cfg.items() if k not in speed}
     return {**config, "train": train, **({"mfs": mfs} if "mfs" in config else {})}
 
 

@@ -25,7 +25,7 @@ SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=
 
 
 def test_the_gate_fades_as_the_authors_schedule():
-    p = lambda fraction: float(mfs.search_probability(11.513, fraction * 1000, 1000))
+    p = lambda fraction: float(mfs.search_probability(11.513, fraction))
     assert p(0) == 1.0
     for fraction, expected in ((0.2, 0.1), (0.4, 0.01), (1.0, 1e-5)):
         assert p(fraction) == pytest.approx(expected, rel=1e-3)
@@ -35,39 +35,51 @@ def test_the_gate_fades_as_the_authors_schedule():
 
 def test_the_gate_draws_are_seeded_and_pass_at_the_probability():
     key = jax.random.PRNGKey(5)
-    gate = mfs.search_gate(key, 200, 1000, 11.513, 20_000)
-    np.testing.assert_array_equal(gate, mfs.search_gate(key, 200, 1000, 11.513, 20_000))
+    probability = mfs.search_probability(11.513, 0.2)
+    gate = mfs.search_gate(key, probability, 20_000)
+    np.testing.assert_array_equal(gate, mfs.search_gate(key, probability, 20_000))
     draws = np.asarray(jax.random.uniform(key, (20_000,)))
     np.testing.assert_array_equal(gate, draws < np.exp(-11.513 * 0.2))
     passed = int(gate.sum())
     assert abs(passed - 2000) < 5 * np.sqrt(20_000 * 0.1 * 0.9)
 
 
-@pytest.fixture(scope="module")
-def closed_gate():
-    """Four cycles of uniform actions in 16 environments of 2 vehicles: the gate is open at
-    cycle 0 and, with search_decay 50, closed from cycle 1 (p < 4e-6)."""
-    cfg = MFSConfig(search_decay=50.0, run_ahead=0, workers=0)
-    train_cfg = TrainConfig(method="mfs", cycles=4, eval_every=2, steps_per_cycle=20,
+def gate_cycles(cfg: MFSConfig, cycles: int, reached: float | None = None,
+                run_cycles: int = 4):
+    """The first `cycles` cycles of a run of run_cycles, uniform actions in 16 environments
+    of 2 vehicles -> per cycle the tally's increments, the stored episode and
+    MFSState.reached after it; reached, when given, is set before the first cycle."""
+    train_cfg = TrainConfig(method="mfs", cycles=run_cycles, eval_every=2, steps_per_cycle=20,
                             num_envs=16, checkpoint_every=0)
     trainer = make_trainer(train_cfg, SIM2, SAC_CFG, mfs_cfg=cfg)
     carry = trainer.init(seed_keys(train_cfg))
+    if reached is not None:
+        carry = carry.replace(explore=carry.explore.replace(
+            reached=jnp.full_like(carry.explore.reached, reached)))
     solver, tally, per_cycle = Solver(SIM2, cfg), Tally.zeros(1), []
-    for cycle in range(4):
+    for cycle in range(cycles):
         before = tally
         carry, chunk, tally = run_cycle(trainer.mfs, solver, carry, cycle, jnp.asarray(True),
                                         None, tally)
         delta = {name: int(getattr(tally, name)[0] - getattr(before, name)[0])
                  for name in Tally._fields}
-        per_cycle.append((delta, jax.tree.map(lambda x: np.asarray(x)[0], chunk)))
+        per_cycle.append((delta, jax.tree.map(lambda x: np.asarray(x)[0], chunk),
+                          float(carry.explore.reached[0])))
     return per_cycle
 
 
+@pytest.fixture(scope="module")
+def closed_gate():
+    """The gate is open at cycle 0 and, with search_decay 50, closed from cycle 1
+    (p < 4e-6)."""
+    return gate_cycles(MFSConfig(search_decay=50.0, run_ahead=0, workers=0), 4)
+
+
 def test_a_closed_gate_stores_every_crash_and_counts_it_gated_out(closed_gate):
-    first, _ = closed_gate[0]
+    first, _, _ = closed_gate[0]
     assert first["puzzles_gated_out"] == 0  # p = 1
     gated = 0
-    for delta, chunk in closed_gate[1:]:
+    for delta, chunk, _ in closed_gate[1:]:
         crash_steps = int(chunk.crashed.any(axis=-1).sum())  # two vehicles: one puzzle each
         assert delta["puzzles_found"] == 0 and delta["rewinds"] == 0
         assert delta["puzzles_gated_out"] == crash_steps
@@ -76,6 +88,29 @@ def test_a_closed_gate_stores_every_crash_and_counts_it_gated_out(closed_gate):
         assert (chunk.transitions.reward[crashed].min(axis=-1) <= SIM2.r_crash + 1).all()
         gated += crash_steps
     assert gated > 0
+
+
+def test_reached_is_the_moving_share_of_vehicles_that_arrived(closed_gate):
+    expected = 0.0
+    for _, chunk, reached in closed_gate:
+        expected = 0.9 * expected + 0.1 * chunk.arrived.any(axis=0).mean()
+        assert reached == pytest.approx(expected, abs=1e-6)
+    assert expected > 0
+
+
+@pytest.mark.parametrize("fade", ["cycle", "reaches"])
+def test_the_reaches_gate_fades_with_arrivals_not_cycles(fade):
+    """Three cycles of a 1000-cycle run with every vehicle counted as arrived: the cycle
+    fade's p is >= 0.9 there, the reaches fade's exp(-50 * reached) < 1e-19."""
+    cfg = MFSConfig(search_decay=50.0, search_fade=fade, run_ahead=0, workers=0)
+    cycles = gate_cycles(cfg, 3, reached=1.0, run_cycles=1000)
+    found = sum(delta["puzzles_found"] for delta, _, _ in cycles)
+    gated = sum(delta["puzzles_gated_out"] for delta, _, _ in cycles)
+    if fade == "cycle":
+        assert found > gated
+    else:
+        crash_steps = sum(int(chunk.crashed.any(axis=-1).sum()) for _, chunk, _ in cycles)
+        assert found == 0 and gated == crash_steps > 0
 
 
 def test_retry_goes_one_step_back_and_its_mark_is_spent_once():
@@ -190,6 +225,7 @@ def test_the_presets_compose_and_fields_override_them():
      "MFSConfig.failed_search='again' is invalid: allowed one of ('stand', 'retry')"),
     (lambda: MFSConfig(lf_neighbours="moving"), "MFSConfig.lf_neighbours='moving' is invalid"),
     (lambda: MFSConfig(search_window="end"), "MFSConfig.search_window='end' is invalid"),
+    (lambda: MFSConfig(search_fade="crashes"), "MFSConfig.search_fade='crashes' is invalid"),
     (lambda: sim.SimConfig(observation="raw"), "SimConfig.observation='raw' is invalid"),
 ])
 def test_bad_authors_settings_fail_naming_the_field(make, message):
