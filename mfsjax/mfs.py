@@ -66,7 +66,7 @@ from mfsjax.puzzle import (
     solve_many,
 )
 from mfsjax.puzzle.mixer import step_plans
-from mfsjax.rollout import ExploreParams, Explorer, TrainCarry, Trajectory
+from mfsjax.rollout import SEED_AXIS, ExploreParams, Explorer, TrainCarry, Trajectory
 from mfsjax.sac import SAC, Transition, buffer_add
 from mfsjax.tally import Tally
 from mfsjax.validation import ConfigError, checker, is_int
@@ -242,12 +242,19 @@ class MFSState:
 
 
 class Decisions(NamedTuple):
-    """The host's answer for the paused environments of one seed (leading (E,) axis)."""
+    """The host's answer for the paused environments of one seed, one row per decided
+    environment (K rows, a power of two; padding rows have index E and are dropped)."""
 
-    decided: Array  # (E,) bool: the paused environments these decisions are for
-    rewind: Array  # (E,) bool: go back to the puzzle's t_start and follow the new plans
-    plan_action: Array  # (E, H, n, 2) the plans' actions (mfs; unused by expert)
-    plan_length: Array  # (E, n) int32 steps of each vehicle's plan, 0 for no plan
+    index: Array  # (K,) int32: the decided environments
+    rewind: Array  # (K,) bool: go back to the puzzle's t_start and follow the new plans
+    plan_action: Array  # (K, H, n, 2) the plans' actions (mfs; unused by expert)
+    plan_length: Array  # (K, n) int32 steps of each vehicle's plan, 0 for no plan
+
+
+def rows_bucket(count: int, num_envs: int) -> int:
+    """The rows a transfer of `count` environments' data pads to: the next power of two (at
+    most E), so the transfers compile for at most log2(E) + 1 sizes."""
+    return min(num_envs, 1 << max(0, count - 1).bit_length())
 
 
 class Report(NamedTuple):
@@ -319,6 +326,7 @@ class SeedRollout(NamedTuple):
     step: Callable  # loop, ExploreParams, cycle, last_episode, expert_params -> loop
     report: Callable  # loop, cycle, last_episode -> Report
     resolve: Callable  # carry, Decisions -> carry
+    paused_puzzles: Callable  # carry, (K,) env index -> PuzzleFlags (K, ...)
     finish: Callable  # carry, cycle -> carry, Trajectory, counts
 
 
@@ -331,7 +339,7 @@ def make_seed_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, 
     bind = lambda fn: functools.partial(fn, spec)
     return SeedRollout(init=bind(init_state), chunk_continues=bind(chunk_continues),
                        step=bind(step), report=bind(report), resolve=bind(resolve),
-                       finish=bind(finish))
+                       paused_puzzles=bind(paused_puzzles), finish=bind(finish))
 
 
 def init_state(spec: RolloutSpec, carry: TrainCarry) -> MFSState:
@@ -406,13 +414,18 @@ def _start_episodes(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs
     """Reset the environments `may_start` (E,) into their next episode: its first
     observation in the episode buffer, no plans, a fresh history, window and marks."""
     T, E = spec.max_steps, spec.num_envs
-    reset_obs, reset_state = jax.vmap(spec.env.reset)(jax.random.split(key, E))
-    env_state = _pick(may_start, reset_state, env_state)
-    obs = _pick(may_start, reset_obs, obs)
+
+    def reset(env_state, obs):
+        reset_obs, reset_state = jax.vmap(spec.env.reset)(jax.random.split(key, E))
+        return _pick(may_start, reset_state, env_state), _pick(may_start, reset_obs, obs)
+    # the scene sampling only on steps where some environment of some seed starts an
+    # episode: a condition that differs along the seed vmap would make the cond a select
+    starting = jax.lax.psum(jnp.any(may_start).astype(jnp.int32), SEED_AXIS) > 0
+    env_state, obs = jax.lax.cond(starting, reset, lambda *state: state, env_state, obs)
     episode = state.episode + may_start
     ep = state.episodes
     ep = ep.replace(obs=ep.obs.at[episode % spec.rows, jnp.where(may_start, 0, T + 1),
-                                  jnp.arange(E)].set(reset_obs, mode="drop"))
+                                  jnp.arange(E)].set(obs, mode="drop"))
     state = state.replace(
         episodes=ep, episode=episode,
         plans=state.plans.replace(active=state.plans.active & ~may_start[:, None]),
@@ -513,14 +526,16 @@ def report(spec: RolloutSpec, loop, cycle, last_episode) -> Report:
 def resolve(spec: RolloutSpec, carry: TrainCarry, decisions: Decisions) -> TrainCarry:
     """Rewind where decided so (restore S_t_start, reset the plans); with retry, take the
     failed searches' environments back to the crashing step's start; unpause the decided."""
-    spec.traces["resolve"] += 1
+    spec.traces[f"resolve/{decisions.index.shape[0]}"] += 1
     cfg, E, n = spec.mfs_cfg, spec.num_envs, spec.env.cfg.n_vehicles
     state = carry.explore
-    rewind = decisions.rewind & decisions.decided & state.paused
+    scatter = lambda full, rows: full.at[decisions.index].set(rows, mode="drop")
+    decided = scatter(jnp.zeros(E, bool), True) & state.paused
+    rewind = scatter(jnp.zeros(E, bool), decisions.rewind) & decided
     puzzle = state.puzzle
     row = state.episode % spec.rows
     if cfg.failed_search == "retry":
-        carry, state = _retry(carry, decisions.decided & state.paused & ~rewind)
+        carry, state = _retry(carry, decided & ~rewind)
     if cfg.keep_crash_transitions:
         carry = carry.replace(buffer=_keep_dropped(carry.buffer, state, rewind, cfg.t_h))
     start = EnvState(sim=sim.SimState(pose=puzzle.pose, target=puzzle.target,
@@ -528,9 +543,9 @@ def resolve(spec: RolloutSpec, carry: TrainCarry, decisions: Decisions) -> Train
     carry = carry.replace(
         env_state=_pick(rewind, start, carry.env_state),
         obs=_pick(rewind, state.episodes.obs[row, puzzle.t_start, jnp.arange(E)], carry.obs))
-    length = decisions.plan_length
-    plans = PlanBuffer(action=decisions.plan_action, length=length,
-                       step=jnp.zeros_like(length), active=length > 0)
+    length = scatter(jnp.zeros((E, n), jnp.int32), decisions.plan_length)
+    plans = PlanBuffer(action=scatter(state.plans.action, decisions.plan_action),
+                       length=length, step=jnp.zeros_like(length), active=length > 0)
     window = rewind & cfg.search_once_per_window & (cfg.search_window == "crash")
     state = state.replace(
         history=state.history.replace(t=jnp.where(rewind, puzzle.t_start - 1,
@@ -538,8 +553,14 @@ def resolve(spec: RolloutSpec, carry: TrainCarry, decisions: Decisions) -> Train
         plans=_pick(rewind, plans, state.plans),
         history_valid_from=jnp.where(rewind, puzzle.t_start, state.history_valid_from),
         window_end=jnp.where(window, puzzle.t, state.window_end),
-        paused=state.paused & ~decisions.decided)
+        paused=state.paused & ~decided)
     return carry.replace(explore=state)
+
+
+def paused_puzzles(spec: RolloutSpec, carry: TrainCarry, index) -> PuzzleFlags:
+    """The puzzles of the environments `index` (K,) (padding: E), for the host to fetch."""
+    spec.traces[f"paused_puzzles/{index.shape[0]}"] += 1
+    return jax.tree.map(lambda x: jnp.take(x, index, axis=0, mode="clip"), carry.explore.puzzle)
 
 
 def finish(spec: RolloutSpec, carry: TrainCarry, cycle):
@@ -645,15 +666,17 @@ class MFS(NamedTuple):
     seed: SeedRollout  # the per-seed functions (TrainCarry.explore comes from seed.init)
     init: Callable  # carry -> MFSState (S, ...)
     chunk: Callable  # carry, cycle, uniform, expert -> carry, Report (S, ...)
-    resolve: Callable  # carry, Decisions (S, E, ...) -> carry
+    resolve: Callable  # carry, Decisions (S, K, ...) -> carry
+    paused_puzzles: Callable  # carry, (S, K) env index -> PuzzleFlags (S, K, ...)
     finish: Callable  # carry, cycle -> carry, Trajectory (S, T, E, ...), counts
     mfs_cfg: MFSConfig
     expert: bool
     horizon: int  # plan horizon H
-    # traces per function (each should be 1). Not chex.assert_max_traces: its counter is global
-    # and keyed by the call stack and source where the function is wrapped, so every MFS built
-    # in one process (one per configuration: tests, benchmarks, sweeps) would share one count
-    # per function and a second MFS's first, legitimate trace raises (checked: two jitted
+    num_envs: int  # E
+    # traces per function and transfer size (each should be 1). Not chex.assert_max_traces: its
+    # counter is global and keyed by the call stack and source where the function is wrapped, so
+    # every MFS built in one process (one per configuration: tests, benchmarks, sweeps) would share
+    # one count per function and a second MFS's first, legitimate trace raises (checked: two jitted
     # closures from one factory); it cannot wrap the functools.partial objects used here
     # (inspect.getsource fails); and it only raises, where tests read these counts per MFS.
     traces: Counter
@@ -677,9 +700,10 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
         seed=seed, init=jax.jit(jax.vmap(seed.init)),
         chunk=jax.jit(chunk, donate_argnums=0),
         resolve=jax.jit(jax.vmap(seed.resolve), donate_argnums=0),
+        paused_puzzles=jax.jit(jax.vmap(seed.paused_puzzles)),
         finish=jax.jit(jax.vmap(seed.finish, in_axes=(0, None)), donate_argnums=0),
         mfs_cfg=mfs_cfg, expert=expert, horizon=mfs_cfg.plan_horizon(env.cfg.max_steps),
-        traces=traces)
+        num_envs=num_envs, traces=traces)
 
 
 def _run_chunk(seed: SeedRollout, run_ahead: int, traces: Counter, carry: TrainCarry, cycle,
@@ -689,7 +713,7 @@ def _run_chunk(seed: SeedRollout, run_ahead: int, traces: Counter, carry: TrainC
     traces["chunk"] += 1
     last_episode = cycle + run_ahead
     params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
-    seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
+    seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes, axis_name=SEED_AXIS)
     loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
             carry.explore)
     loop = jax.lax.while_loop(
@@ -702,18 +726,19 @@ def _run_chunk(seed: SeedRollout, run_ahead: int, traces: Counter, carry: TrainC
             seeds(seed.report, None, None)(loop, cycle, last_episode))
 
 
-def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFlags,
+def decide(mfs: MFS, solver: Solver | None, index: np.ndarray, puzzle: PuzzleFlags,
            expert_horizon: int) -> tuple[Decisions, dict]:
-    """Host side: the puzzles of the paused environments (S, E), solved (mfs) or handed to
-    the expert, as Decisions (S, E, ...) and the chunk's counts per seed."""
-    seeds, num_envs = paused.shape
+    """Host side: the puzzles of the paused environments `index` (S, K) (padding: E), solved
+    (mfs) or handed to the expert, as Decisions (S, K, ...) and the chunk's counts per seed."""
+    seeds, rows = index.shape
     n = puzzle.component.shape[-1]
-    rewind = np.zeros((seeds, num_envs), bool)
-    action = np.zeros((seeds, num_envs, mfs.horizon, n, 2), np.float32)
-    length = np.zeros((seeds, num_envs, n), np.int32)
+    decided = index < mfs.num_envs
+    rewind = np.zeros((seeds, rows), bool)
+    action = np.zeros((seeds, rows, mfs.horizon, n, 2), np.float32)
+    length = np.zeros((seeds, rows, n), np.int32)
     found, solved, lf, last_lf = (np.zeros(seeds, np.int64) for _ in range(4))
     puzzles = [(s, p) for s in range(seeds) for p in extract_puzzles(
-        jax.tree.map(lambda x: x[s], puzzle)._replace(found=paused[s]))]
+        jax.tree.map(lambda x: x[s], puzzle)._replace(found=decided[s]))]  # p.env: a row
     for s, _ in puzzles:
         found[s] += 1
     if mfs.expert:
@@ -732,12 +757,24 @@ def decide(mfs: MFS, solver: Solver | None, paused: np.ndarray, puzzle: PuzzleFl
                 length[s, p.env, list(p.dep)] = len(steps)
     # a rewind resets all of the environment's plans: its failed components keep none
     length[~rewind] = 0
-    retries = paused & ~rewind if mfs.mfs_cfg.failed_search == "retry" else np.zeros_like(paused)
+    retries = decided & ~rewind if mfs.mfs_cfg.failed_search == "retry" else np.zeros_like(
+        decided)
     counts = {"puzzles_found": found, "puzzles_solved": solved, "lf_samples": lf,
               "rewinds": rewind.sum(axis=1), "retries": retries.sum(axis=1)}
     last = {"searched": found > 0, "lf_steps": last_lf}
-    return Decisions(decided=paused, rewind=rewind, plan_action=action,
+    return Decisions(index=index, rewind=rewind, plan_action=action,
                      plan_length=length), counts, last
+
+
+def fetch_paused(mfs: MFS, carry: TrainCarry, paused: np.ndarray):
+    """The rows of the environments `paused` (S, E) -> their index (S, K) (padding: E) and
+    their puzzles (S, K, ...) on the host; K is `rows_bucket` of the most paused in a seed."""
+    rows = rows_bucket(int(paused.sum(axis=1).max()), mfs.num_envs)
+    index = np.full((paused.shape[0], rows), mfs.num_envs, np.int32)
+    for s, envs in enumerate(paused):
+        where = np.flatnonzero(envs)
+        index[s, :len(where)] = where
+    return index, jax.device_get(mfs.paused_puzzles(carry, index))
 
 
 def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, uniform,
@@ -754,7 +791,7 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
     """
     cycle_arg = jnp.int32(cycle)
     timings = Counter() if timings is None else timings
-    pending = None  # (paused (S, E), their puzzles) not decided yet
+    pending = None  # (index (S, K) of paused environments, their puzzles) not decided yet
     last_lf = np.zeros(carry.key.shape[0], np.int64)  # the cycle's last search, per seed
     while True:
         carry, report = mfs.chunk(carry, cycle_arg, uniform, expert_params)
@@ -762,7 +799,7 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
         if pending is not None:  # the chunk is running meanwhile
             carry, tally = _decide_and_resolve(mfs, solver, carry, pending, tally, last_lf,
                                                timings)
-            decided, pending = pending[0], None
+            decided, pending = pending_mask(mfs, pending[0]), None
         started = time.perf_counter()
         paused, complete, steps = jax.device_get(report)
         timings["rollout"] += time.perf_counter() - started
@@ -770,7 +807,7 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
         timings["steps"] += int(steps[0])
         new = paused & ~decided  # the chunk ended before the rewinds just queued
         if new.any():
-            pending = (new, jax.device_get(carry.explore.puzzle))
+            pending = fetch_paused(mfs, carry, new)
             if not mfs.mfs_cfg.overlap_search or complete.all():
                 carry, tally = _decide_and_resolve(mfs, solver, carry, pending, tally,
                                                    last_lf, timings)
@@ -784,10 +821,17 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
                                         lf_samples_as_authors=last_lf)
 
 
+def pending_mask(mfs: MFS, index: np.ndarray) -> np.ndarray:
+    """(S, E) bool: the environments of `fetch_paused`'s index (S, K)."""
+    mask = np.zeros((index.shape[0], mfs.num_envs + 1), bool)
+    mask[np.arange(index.shape[0])[:, None], index] = True
+    return mask[:, :-1]
+
+
 def _decide_and_resolve(mfs: MFS, solver: Solver | None, carry: TrainCarry, pending,
                         tally: Tally, last_lf: np.ndarray, timings: Counter):
-    """Decide the pending puzzles (paused (S, E), their PuzzleFlags) and dispatch the rewinds
-    -> carry, tally; last_lf (S,) takes each seed's last search's LF steps."""
+    """Decide the pending puzzles (`fetch_paused`'s index (S, K) and PuzzleFlags) and dispatch
+    the rewinds -> carry, tally; last_lf (S,) takes each seed's last search's LF steps."""
     started = time.perf_counter()
     decisions, counts, last = decide(mfs, solver, *pending, mfs.mfs_cfg.expert_horizon)
     last_lf[last["searched"]] = last["lf_steps"][last["searched"]]

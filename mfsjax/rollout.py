@@ -20,6 +20,7 @@ from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.sac import SAC, AgentState, ReplayBuffer, Transition
 
 Array = Any
+SEED_AXIS = "seed"  # the vmap axis of the trainer's seeds (named: a rollout's reset condition)
 
 
 @struct.dataclass

@@ -35,6 +35,7 @@ from mfsjax.actors import save_actors
 from mfsjax.env import NavigationEnv
 from mfsjax.mfs import MFS, MFSConfig
 from mfsjax.rollout import (
+    SEED_AXIS,
     EpochOutputs,
     ExploreParams,
     Explorer,
@@ -50,7 +51,6 @@ from mfsjax.validation import ConfigError, checker, is_int, is_real
 
 Array = Any
 METHODS = ("sac", "mfs", "expert")
-SEED_AXIS = "seed"  # the vmap axis of the seeds (named: the rollout's reset condition)
 EVAL_SEED = 7919  # the evaluation scenes: the same for every epoch, method and training seed
 COUNTS = ("hf_samples", "lf_samples", "lf_samples_as_authors", "puzzles_found",
           "puzzles_gated_out", "puzzles_solved", "rewinds", "retries", "plan_transitions",

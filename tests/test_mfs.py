@@ -137,9 +137,9 @@ def reference(trainer, tmp_path_factory):
     """The mfs run, with every host decision recorded."""
     decisions = []
 
-    def recording(rollout, solver, paused, puzzle, horizon):
-        answer, counts, last = decide(rollout, solver, paused, puzzle, horizon)
-        decisions.append((paused, puzzle, answer))
+    def recording(rollout, solver, index, puzzle, horizon):
+        answer, counts, last = decide(rollout, solver, index, puzzle, horizon)
+        decisions.append((index < TRAIN.num_envs, puzzle, answer))
         return answer, counts, last
 
     decide = mfs.decide
@@ -238,8 +238,9 @@ def test_no_recompiles_across_chunks_cycles_and_runs(reference, trainer):
     _, _, decisions, _ = reference
     assert len(decisions) >= 2  # several chunks with puzzles, each followed by a resolve
     traces = trainer.mfs.traces  # after three runs of several cycles of several chunks each
-    assert {name: traces[name] for name in ("chunk", "resolve", "finish")} == {
-        "chunk": 1, "resolve": 1, "finish": 1}
+    assert {"chunk", "finish"} <= set(traces) and any(k.startswith("resolve/") for k in traces)
+    # each function once per transfer size (init: once per trainer.init call)
+    assert {v for k, v in traces.items() if k != "init"} == {1}, traces
 
 
 def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference, trainer):

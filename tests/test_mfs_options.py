@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from mfsjax import sim
+from mfsjax import mfs, sim
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.train import TrainConfig, make_trainer, train
@@ -40,9 +40,11 @@ class Run:
 
         def recording(carry, decisions):
             state = carry.explore
-            episode, t, t_start, paused, decided, rewind = (np.asarray(x) for x in jax.device_get(
-                (state.episode, state.puzzle.t, state.puzzle.t_start, state.paused,
-                 decisions.decided, decisions.rewind)))
+            episode, t, t_start, paused = (np.asarray(x) for x in jax.device_get(
+                (state.episode, state.puzzle.t, state.puzzle.t_start, state.paused)))
+            decided = mfs.pending_mask(trainer.mfs, decisions.index)
+            rewind = mfs.pending_mask(trainer.mfs, np.where(decisions.rewind, decisions.index,
+                                                            TRAIN.num_envs))
             self.records.append((episode, t, t_start, decided & paused,
                                  rewind & decided & paused))
             return resolve(carry, decisions)
