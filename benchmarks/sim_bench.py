@@ -52,9 +52,14 @@ TARGET_SPEEDUP = 100
 DEFAULT_OUT = Path(__file__).parent / "results" / "sim_bench.json"
 
 
-def bench_config(fidelity: Fidelity, n_vehicles: int = N_VEHICLES) -> sim.SimConfig:
+def bench_config(fidelity: Fidelity, n_vehicles: int = N_VEHICLES,
+                 matched_obs: bool = False) -> sim.SimConfig:
+    """The benchmark's simulator at a fidelity; matched_obs: a laser block of one slot per ray
+    (at least one), as wide as VMAS's lidar observation, instead of the library's 128 slots
+    at every level (which let one policy act at all of them)."""
+    slots = max(1, fidelity.n_laser) if matched_obs else sim.SimConfig.obs_laser_dim
     return sim.SimConfig(n_vehicles=n_vehicles, n_laser=fidelity.n_laser,
-                         substeps=fidelity.substeps)
+                         substeps=fidelity.substeps, obs_laser_dim=slots)
 
 
 def jax_seconds(cfg: sim.SimConfig, n_envs: int, steps: int, repeats: int) -> float:
@@ -124,7 +129,7 @@ class Row(NamedTuple):
 
 
 def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
-    cfg = bench_config(fidelity)
+    cfg = bench_config(fidelity, matched_obs=args.matched_obs)
     n = cfg.n_vehicles
 
     def rates(seconds, envs, steps):
@@ -304,6 +309,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true",
                         help="a subset: E in {1, 64}, rays in {0, 128}, short rollouts")
+    parser.add_argument("--matched-obs", action="store_true",
+                        help="observations with one laser slot per ray, as wide as VMAS's")
     parser.add_argument("--envs", type=int, nargs="+", help=f"default {ENV_COUNTS}")
     parser.add_argument("--lasers", type=int, nargs="+", help=f"default {LASER_LEVELS}")
     parser.add_argument("--steps", type=int, help="steps per jax rollout (default 100)")

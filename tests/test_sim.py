@@ -347,3 +347,17 @@ def test_the_range_observation_is_the_proximity_one_in_metres(n_laser):
         assert (far[..., 2:] == proximity.laser_range).all()
     else:
         assert (far[..., 2:] < proximity.laser_range).any()  # something is seen
+
+
+def test_the_vectorised_arctan2_is_numpys_to_float32_rounding():
+    from mfsjax.sim.arrays import arctan2
+    rng = np.random.default_rng(0)
+    scale = rng.choice([1e-4, 1.0, 1e4], 20_000)
+    y = (rng.normal(size=20_000) * scale).astype(np.float32)
+    x = rng.normal(size=20_000).astype(np.float32)
+    edges = np.array([0.0, 1.0, -1.0, 0.0, 1.0, -1.0, 1e-30, -3.0], np.float32)
+    y, x = np.concatenate([y, edges]), np.concatenate([x, edges[::-1]])
+    got = np.asarray(jax.jit(arctan2)(y, x))
+    np.testing.assert_allclose(got, np.arctan2(y.astype(np.float64), x.astype(np.float64)),
+                               rtol=0, atol=3e-7)
+    assert arctan2(np.float64(1.0), np.float64(-1.0), np) == math.atan2(1.0, -1.0)

@@ -42,3 +42,28 @@ def sincos(angle, xp=jnp):
     cos = xp.where(odd, sin_r, cos_r)
     return (xp.where(quadrant >= 2, -sin, sin),
             xp.where((quadrant == 1) | (quadrant == 2), -cos, cos))
+
+
+_TAN_PI_8 = 0.41421356237309503
+
+
+def arctan2(y, x, xp=jnp):
+    """The angle of (x, y) in [-pi, pi], from one reduction to [0, tan(pi / 8)] and a short
+    polynomial (Cephes' single-precision atan), accurate to about 2e-7 in float32.
+
+    XLA's CPU atan2 is a scalar library call, and in the naive policy it cost more than the
+    whole simulator step. NumPy keeps its own exact function.
+    """
+    if xp is not jnp:
+        return xp.arctan2(y, x)
+    ax, ay = xp.abs(x), xp.abs(y)
+    high, low = xp.maximum(ax, ay), xp.minimum(ax, ay)
+    ratio = low / xp.where(high > 0, high, 1.0)  # in [0, 1]
+    reduced = ratio > _TAN_PI_8
+    r = xp.where(reduced, (ratio - 1) / (ratio + 1), ratio)  # |r| <= tan(pi / 8)
+    z = r * r
+    angle = ((((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z
+              - 3.33329491539e-1) * z * r + r + xp.where(reduced, math.pi / 4, 0.0))
+    angle = xp.where(ay > ax, math.pi / 2 - angle, angle)
+    angle = xp.where(x < 0, math.pi - angle, angle)
+    return xp.where(y < 0, -angle, angle)

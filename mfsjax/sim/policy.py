@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from mfsjax.sim.arrays import sincos
+from mfsjax.sim.arrays import arctan2, sincos
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.state import SimState
 
@@ -20,5 +20,5 @@ def target_in_vehicle_frame(state: SimState, xp=jnp):
 def naive_policy(state: SimState, cfg: SimConfig, xp=jnp):
     """(..., n, 2) full speed ahead, steering (saturated) at the target's bearing."""
     local = target_in_vehicle_frame(state, xp)
-    steer = xp.clip(xp.arctan2(local[..., 1], local[..., 0]) / cfg.max_steer, -1.0, 1.0)
+    steer = xp.clip(arctan2(local[..., 1], local[..., 0], xp) / cfg.max_steer, -1.0, 1.0)
     return xp.stack([xp.ones_like(steer), steer], axis=-1)
