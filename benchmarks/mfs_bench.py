@@ -1,22 +1,24 @@
 """Wall time per training cycle of the mfs method beside sac's, in the same process.
 
-    python -m benchmarks.mfs_bench                     # E = 1 (the paper) and E = 1024
+    python -m benchmarks.mfs_bench                     # E = 1 (the paper) and E = 1024, fresh
+    python -m benchmarks.mfs_bench --actor <data_cost run>/sac/actor.msgpack  # and saved
     python -m benchmarks.mfs_bench --envs 1 --cycles 10
     python -m benchmarks.mfs_bench --quick             # E = 1, 3 cycles
-    python -m benchmarks.mfs_bench --actor <data_cost run>/sac/actor.msgpack
 
 The paper's settings: 6 vehicles, 128 rays, 10 sub-steps, cycles of 100 HF steps per
 environment, 20 SAC updates of batch 256 on the 128-128 MLP; the search with t_multi 2,
 t_max 100. A cycle is what `mfsjax.train.train` runs: the rollout (for mfs: chunks, searches,
 rewinds), storing the cycle's transitions, the updates. Both methods start from the same fresh
 actor (its own sampled actions, not the warm-up's uniform ones, so crashes are those of an
-untrained policy: the most puzzles), or with --actor from a saved trained one (the crash rate
-of a run well into training), and run their cycles alternately, so other load on the machine
+untrained policy: the most puzzles), and with --actor also from a saved trained one (the crash
+rate of a run well into training), and run their cycles alternately, so other load on the machine
 hurts both alike. Reported: mean (the table's ratio) and median seconds per cycle, and per
 mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps, chunks,
 and where its time went. Prints a table and writes JSON (default
-benchmarks/results/mfs_bench.json). The mean is the measure at E > 1: an environment that
-runs ahead does part of the next cycle's work, so single cycles take 1 or 2 episodes' steps.
+benchmarks/results/mfs_bench.json, its `cases` one {num_envs, actor, sac_s, mfs_s, ratio}
+each). The mean is the measure at E > 1: an environment that runs ahead does part of the next
+cycle's work, so single cycles take 1 or 2 episodes' steps. Every crash is searched
+(search_decay 0, the gate's value at the start of training): the most search work per cycle.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from mfsjax.sim import SimConfig
 from mfsjax.tally import Tally
 from mfsjax.train import TrainConfig, make_trainer, seed_keys
 
-TARGET_RATIO = 1.5
+TARGET_RATIOS = {1: 1.1, 1024: 1.2}  # mfs / sac per cycle at most, by E (others: 1.2)
 DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
 
 
@@ -143,7 +145,7 @@ def table(rows: list[dict]) -> str:
             f"{r['mfs_chunks_per_cycle']:>6.1f} {r['mfs_rollout_per_cycle']:>7.3f} "
             f"{r['mfs_search_per_cycle']:>8.3f}")
     lines.append(f"(means over the measured cycles; ratio = mfs / sac, target <= "
-                 f"{TARGET_RATIO}; hf, found, solved, lf, steps, chunks, roll and search are "
+                 f"{TARGET_RATIOS} by E; hf, found, solved, lf, steps, chunks, roll and search are "
                  f"means per mfs cycle)")
     return "\n".join(lines)
 
@@ -160,7 +162,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--overlap-search", action=argparse.BooleanOptionalAction,
                         default=mfs.MFSConfig.overlap_search)
     parser.add_argument("--actor", type=Path, default=None,
-                        help="a saved actor.msgpack both methods start from (default: fresh)")
+                        help="a saved actor.msgpack: each E also starts both methods from it")
+    parser.add_argument("--search-decay", type=float, default=0.0)
     parser.add_argument("--quick", action="store_true", help="E = 1, 3 cycles")
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -168,18 +171,23 @@ def main(argv=None) -> dict:
     if args.quick:
         args.envs, args.cycles = [1], [3]
     mfs_cfg = mfs.MFSConfig(chunk_steps=args.chunk_steps, workers=args.workers,
-                            run_ahead=args.run_ahead, overlap_search=args.overlap_search)
+                            run_ahead=args.run_ahead, overlap_search=args.overlap_search,
+                            search_decay=args.search_decay)
     rows = []
     for i, num_envs in enumerate(args.envs):
         cycles = args.cycles[min(i, len(args.cycles) - 1)]
-        rows.append(measure(num_envs, cycles, args.warmup, mfs_cfg, args.quiet, args.actor))
+        for actor in (None, args.actor) if args.actor else (None,):
+            rows.append(measure(num_envs, cycles, args.warmup, mfs_cfg, args.quiet, actor))
     print(table(rows))
+    cases = [{"num_envs": r["n_envs"], "actor": "fresh" if r["actor"] == "fresh" else "saved",
+              "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio_mean"],
+              "target": TARGET_RATIOS.get(r["n_envs"], 1.2)} for r in rows]
     result = {"meta": {"jax": jax.__version__, "backend": jax.default_backend(),
                        "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
                        "machine": platform.machine(), "load_average": os.getloadavg(),
                        "mfs_config": mfs_cfg.__dict__, "args": {k: str(v) for k, v in
                                                                vars(args).items()}},
-              "target_ratio": TARGET_RATIO, "rows": rows}
+              "cases": cases, "rows": rows}
     write_report(args.out, result)
     return result
 

@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import NamedSharding, PartitionSpec
 
 from mfsjax import sim
 from mfsjax.actors import load_expert
@@ -97,7 +98,9 @@ class MFSConfig:
     search_once_per_window: after a rewind for a crash at episode step t, crashes at steps
     <= t of that episode start no search (as the authors' code). workers: processes solving
     the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU, but
-    one fewer with overlap_search, whose rollout keeps a CPU busy; 0 or 1: in this process).
+    one fewer with overlap_search, whose rollout keeps a CPU busy; 0 or 1, the default: in
+    this process, since a batch's vectorised search pays per round, not per puzzle, and
+    halving the batch over two processes made it slower).
     search_decay: the search gate of the authors' code; a crash the window allows starts a
     search with probability exp(-search_decay * cycle / cycles), else it stands as an
     ordinary crash (0: every crash is searched). search_fade: what the gate fades over;
@@ -135,7 +138,7 @@ class MFSConfig:
     open_loop_plans: bool = False
     search: SearchConfig = MFS_SEARCH  # a mapping of its fields is converted
     overlap_search: bool = False  # decide a chunk's puzzles while the next chunk runs
-    workers: int = -1
+    workers: int = 0
     parallel_min: int = 16
     expert_path: str = ""
     expert_horizon: int = 100
@@ -239,6 +242,17 @@ class MFSState:
     reached: Array  # () float32 moving average of the share of vehicles that reached their
     #   target in a stored episode (search_fade="reaches")
     finite: Array  # () bool every action so far was finite
+
+
+def explore_sharding(state: MFSState, mesh) -> MFSState:
+    """The MFSState's (S, ...) shardings on a (seed, env) mesh: each environment's rows with its
+    environment (the episode buffers' env axis is their fourth), the counters by seed."""
+    on = lambda *axes: NamedSharding(mesh, PartitionSpec("seed", *axes))
+    by_env = {field.name: jax.tree.map(lambda _: on("env"), getattr(state, field.name))
+              for field in dataclasses.fields(state)}
+    return state.replace(**{
+        **by_env, "episodes": jax.tree.map(lambda _: on(None, None, "env"), state.episodes),
+        "hf_steps": on(), "gated_out": on(), "reached": on(), "finite": on()})
 
 
 class Decisions(NamedTuple):
@@ -683,10 +697,12 @@ class MFS(NamedTuple):
 
 
 def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
-             sac: SAC | None = None, expert: bool = False, cycles: int = 1) -> MFS:
+             sac: SAC | None = None, expert: bool = False, cycles: int = 1,
+             constrain: Callable | None = None) -> MFS:
     """Jit and vmap over seeds the functions of `make_seed_rollout` (expert: act with
     sac.act_mean of the expert's parameters instead of plans; cycles: the run's, for the
-    search gate).
+    search gate; constrain: the trainer's carry -> carry sharding constraint, applied to
+    every carry out).
 
     A chunk's while loop runs outside the vmap over seeds, each seed's step masking itself
     once it is done: a vmapped while loop would select between the old and the new carry every
@@ -695,13 +711,17 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
     traces = Counter()
     seed = make_seed_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
                              traces, cycles)
+    keep = (lambda carry: carry) if constrain is None else constrain
+    first_kept = lambda fn: lambda *args: (lambda out: (keep(out[0]),) + out[1:])(fn(*args))
     chunk = functools.partial(_run_chunk, seed, mfs_cfg.run_ahead, traces)
     return MFS(
         seed=seed, init=jax.jit(jax.vmap(seed.init)),
-        chunk=jax.jit(chunk, donate_argnums=0),
-        resolve=jax.jit(jax.vmap(seed.resolve), donate_argnums=0),
+        chunk=jax.jit(first_kept(chunk), donate_argnums=0),
+        resolve=jax.jit(lambda carry, d: keep(jax.vmap(seed.resolve)(carry, d)),
+                        donate_argnums=0),
         paused_puzzles=jax.jit(jax.vmap(seed.paused_puzzles)),
-        finish=jax.jit(jax.vmap(seed.finish, in_axes=(0, None)), donate_argnums=0),
+        finish=jax.jit(first_kept(jax.vmap(seed.finish, in_axes=(0, None))),
+                       donate_argnums=0),
         mfs_cfg=mfs_cfg, expert=expert, horizon=mfs_cfg.plan_horizon(env.cfg.max_steps),
         num_envs=num_envs, traces=traces)
 

@@ -205,7 +205,7 @@ def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
         buffer=jax.tree.map(lambda _: by_seed, carry.buffer),
         env_state=jax.tree.map(lambda _: by_env, carry.env_state),
         obs=by_env, key=by_seed, env_steps=by_seed,
-        explore=jax.tree.map(lambda _: by_seed, carry.explore))
+        explore=None if carry.explore is None else mfs.explore_sharding(carry.explore, mesh))
 
 
 def _init_seed(env: NavigationEnv, sac: SAC, sac_cfg: SACConfig, num_envs: int,
@@ -277,7 +277,9 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
                                  SEED_AXIS)
     mesh = make_mesh(train_cfg.seeds, train_cfg.num_envs, devices)
     num_envs, n = train_cfg.num_envs, sim_cfg.n_vehicles
-    mfs_rollout = _make_mfs(train_cfg, env, sac, mfs_cfg)
+    # the MFS functions constrain their carry like the others (`sharding` is set below)
+    mfs_rollout = _make_mfs(train_cfg, env, sac, mfs_cfg,
+                            lambda carry: jax.lax.with_sharding_constraint(carry, sharding))
     init_seed = functools.partial(_init_seed, env, sac, sac_cfg, num_envs, mfs_rollout)
     abstract = jax.eval_shape(jax.vmap(init_seed), jax.ShapeDtypeStruct((train_cfg.seeds, 2),
                                                                          jnp.uint32))
@@ -300,13 +302,14 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
         mesh=mesh, mfs=mfs_rollout)
 
 
-def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC,
-              mfs_cfg: MFSConfig) -> MFS | None:
+def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC, mfs_cfg: MFSConfig,
+              constrain: Callable) -> MFS | None:
     """The compiled MFS rollout of methods mfs and expert; None for sac."""
     if train_cfg.method == "sac":
         return None
     return mfs.make_mfs(env, explore_policy(sac), mfs_cfg, train_cfg.num_envs, sac,
-                        expert=train_cfg.method == "expert", cycles=train_cfg.cycles)
+                        expert=train_cfg.method == "expert", cycles=train_cfg.cycles,
+                        constrain=constrain)
 
 
 def _sac_explorer(trainer: Trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig,

@@ -60,8 +60,11 @@ def worker(out: Path) -> None:
         for updates in (0, mfs_train.updates_per_cycle):
             cfg = mfs_train.replace(updates_per_cycle=updates)
             trainer = make_trainer(cfg, sim_cfg, sac_cfg, devices=devices, mfs_cfg=mfs_cfg)
-            save(f"mfs_{updates}_{label}", *train(cfg, sim_cfg, sac_cfg, progress=False,
-                                                  trainer=trainer, mfs_cfg=mfs_cfg))
+            results, carry = train(cfg, sim_cfg, sac_cfg, progress=False, trainer=trainer,
+                                   mfs_cfg=mfs_cfg)
+            results["explore_shards"] = [(x.shape, x.sharding.shard_shape(x.shape)) for x in (
+                carry.explore.paused, carry.explore.episodes.obs, carry.explore.hf_steps)]
+            save(f"mfs_{updates}_{label}", results, carry)
     sac = {label: make_trainer(sac_train, sim_cfg, sac_cfg, devices=devices)
            for label, devices in meshes.items()}
     for label in meshes:
@@ -117,6 +120,12 @@ def test_mfs_rollout_sharded_over_four_devices_is_the_one_device_rollout(runs):
     one, carry_one = runs("mfs_0_1")
     four, carry_four = runs("mfs_0_4")
     assert one["mesh"] == {"seed": 1, "env": 1} and four["mesh"] == {"seed": 1, "env": 4}
+    # the MFS state is split over the environments like the environments themselves: one
+    # environment per device (the episode buffers' env axis is their fourth)
+    (paused, paused_shard), (episodes, episodes_shard), (count, count_shard) = four[
+        "explore_shards"]
+    assert paused == [1, 4] and paused_shard == [1, 1] and count_shard == count == [1]
+    assert episodes_shard == episodes[:3] + [1] + episodes[4:] and episodes[3] == 4
     assert one["final_puzzles_solved_per_seed"][0] > 0  # the runs have rewinds to agree on
     for key in COUNTS + ("scores", "scores_unshaped", "naive"):
         assert four[key] == one[key], key
