@@ -6,7 +6,8 @@ A row per run and method: final score, the HF samples saved at each fraction of 
 score (simulated, and stored, with 95% bootstrap intervals), LF samples (ours and counted as
 the authors' code does), puzzles found / gated out / solved, and the evaluation's reaches
 and crashes per vehicle-episode. The savings are recomputed from each results.json
-(`experiments.data_cost.resummarise`), so the table is the runs' own.
+(`experiments.data_cost.resummarise`), so the table is the runs' own. --plot draws each run's
+non-sac mean score against its mean HF samples simulated, beside the first run's sac.
 """
 
 from __future__ import annotations
@@ -38,11 +39,34 @@ def rows(path: Path, fractions, resamples: int) -> list[list[str]]:
     return lines
 
 
+def plot(paths: list[Path], out: Path) -> None:
+    """Mean score over seeds against mean HF samples simulated, a line per run and method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+    for i, path in enumerate(paths):
+        for method, m in json.loads(path.read_text())["methods"].items():
+            if method == "sac" and i > 0:
+                continue
+            label = method if method == "sac" else f"{path.stem} ({method})"
+            ax.plot(np.mean(m["hf_samples_by_epoch"], axis=1), np.mean(m["scores"], axis=1),
+                    label=label, lw=2.5 if method == "sac" else 1.2,
+                    color="black" if method == "sac" else None)
+    ax.set_xlabel("HF samples simulated (mean over seeds)")
+    ax.set_ylabel("evaluation score (mean over seeds)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.savefig(out, dpi=120)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description="one table over several data_cost runs")
     parser.add_argument("results", type=Path, nargs="+", help="data_cost results.json files")
     parser.add_argument("--fractions", type=float, nargs="+", default=[1.0, 0.9])
     parser.add_argument("--resamples", type=int, default=10_000)
+    parser.add_argument("--plot", type=Path, default=None, help="a PNG of the curves")
     args = parser.parse_args(argv)
     for path in args.results:
         if not path.is_file():
@@ -56,6 +80,8 @@ def main(argv=None) -> None:
               "eval reaches / crashes"]
     print(markdown_table(header, [line for path in args.results
                                   for line in rows(path, args.fractions, args.resamples)]))
+    if args.plot:
+        plot(args.results, args.plot)
 
 
 if __name__ == "__main__":

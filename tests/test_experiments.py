@@ -228,11 +228,12 @@ def test_saving_is_undefined_where_sac_never_reaches_its_threshold():
 
 
 @pytest.mark.slow  # the runs fixture: two runner subprocesses
-def test_ablation_table_has_each_runs_own_savings(runs, capsys):
+def test_ablation_table_has_each_runs_own_savings(runs, capsys, tmp_path):
     from experiments import ablation
     results, run_dir, _ = runs["data_cost"]
     ablation.main([str(run_dir / "results.json"), "--fractions", "1.0", "0.9",
-                   "--resamples", "50"])
+                   "--resamples", "50", "--plot", str(tmp_path / "curves.png")])
+    assert (tmp_path / "curves.png").stat().st_size > 0
     lines = capsys.readouterr().out.splitlines()
     rows = {line.split("|")[2].strip(): line for line in lines[2:]}
     assert set(rows) == {"sac", "mfs", "expert"}
