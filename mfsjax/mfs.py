@@ -67,7 +67,7 @@ from mfsjax.puzzle import (
     solve_many,
 )
 from mfsjax.puzzle.mixer import step_plans
-from mfsjax.rollout import SEED_AXIS, ExploreParams, Explorer, TrainCarry, Trajectory
+from mfsjax.rollout import ExploreParams, Explorer, TrainCarry, Trajectory
 from mfsjax.sac import SAC, Transition, buffer_add
 from mfsjax.tally import Tally
 from mfsjax.validation import ConfigError, checker, is_int
@@ -239,6 +239,8 @@ class MFSState:
     plans_before: tuple  # ((E, n) step, (E, n) active) of the plans before the paused step
     hf_steps: Array  # () int32 HF steps simulated since the last finish, rewound ones included
     gated_out: Array  # () int32 crash components the gate let stand since the last finish
+    scenes: tuple  # ((K, E, ...) EnvState, (K, E, n, o) obs) the first scene of each
+    #   environment's episodes e with e % K = k, drawn ahead once a cycle
     reached: Array  # () float32 moving average of the share of vehicles that reached their
     #   target in a stored episode (search_fade="reaches")
     finite: Array  # () bool every action so far was finite
@@ -246,12 +248,14 @@ class MFSState:
 
 def explore_sharding(state: MFSState, mesh) -> MFSState:
     """The MFSState's (S, ...) shardings on a (seed, env) mesh: each environment's rows with its
-    environment (the episode buffers' env axis is their fourth), the counters by seed."""
+    environment (the env axis of the episode buffers is their fourth, of the scenes their
+    third), the counters by seed."""
     on = lambda *axes: NamedSharding(mesh, PartitionSpec("seed", *axes))
     by_env = {field.name: jax.tree.map(lambda _: on("env"), getattr(state, field.name))
               for field in dataclasses.fields(state)}
     return state.replace(**{
         **by_env, "episodes": jax.tree.map(lambda _: on(None, None, "env"), state.episodes),
+        "scenes": jax.tree.map(lambda _: on(None, "env"), state.scenes),
         "hf_steps": on(), "gated_out": on(), "reached": on(), "finite": on()})
 
 
@@ -381,7 +385,15 @@ def init_state(spec: RolloutSpec, carry: TrainCarry) -> MFSState:
         window_end=jnp.full((E,), spec.window_open, jnp.int32),
         marked=jnp.zeros((E, n), bool), paused=jnp.zeros(E, bool), puzzle=puzzle,
         plans_before=no_plan_step, hf_steps=jnp.int32(0), gated_out=jnp.int32(0),
-        reached=jnp.float32(0), finite=jnp.bool_(True))
+        scenes=_draw_scenes(spec, jax.random.fold_in(carry.key, 1)), reached=jnp.float32(0),
+        finite=jnp.bool_(True))
+
+
+def _draw_scenes(spec: RolloutSpec, key) -> tuple:
+    """K random first scenes for each of the E environments: (EnvState, obs) (K, E, ...)."""
+    keys = jax.random.split(key, (spec.rows, spec.num_envs))
+    obs, env_state = jax.vmap(jax.vmap(spec.env.reset))(keys)
+    return env_state, obs
 
 
 def _status(spec: RolloutSpec, state: MFSState, env_state: EnvState, cycle, last_episode):
@@ -407,9 +419,9 @@ def step(spec: RolloutSpec, loop, params, cycle, last_episode, expert_params):
     no-op once chunk_continues is False, so that seeds stepped together stop on their own."""
     proceed = chunk_continues(spec, loop, cycle, last_episode)
     count, env_state, obs, old_key, state = loop
-    key, k_reset, k_act, k_step = jax.random.split(old_key, 4)
+    key, k_act, k_step = jax.random.split(old_key, 3)
     may_start = _status(spec, state, env_state, cycle, last_episode)[0] & proceed
-    env_state, obs, state = _start_episodes(spec, state, env_state, obs, k_reset, may_start)
+    env_state, obs, state = _start_episodes(spec, state, env_state, obs, may_start)
     running = (~state.paused & (env_state.t < spec.max_steps) & (state.episode <= last_episode)
                & proceed)
     t = env_state.t
@@ -423,23 +435,20 @@ def step(spec: RolloutSpec, loop, params, cycle, last_episode, expert_params):
             _pick(running, next_obs, obs), jnp.where(proceed, key, old_key), state)
 
 
-def _start_episodes(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs, key,
-                    may_start):
-    """Reset the environments `may_start` (E,) into their next episode: its first
-    observation in the episode buffer, no plans, a fresh history, window and marks."""
+def _start_episodes(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs, may_start):
+    """Put the environments `may_start` (E,) into their next episode, on its scene drawn
+    ahead: its first observation in the episode buffer, no plans, a fresh history, window
+    and marks. (Drawing scenes here would sample all E every step some episode starts.)"""
     T, E = spec.max_steps, spec.num_envs
-
-    def reset(env_state, obs):
-        reset_obs, reset_state = jax.vmap(spec.env.reset)(jax.random.split(key, E))
-        return _pick(may_start, reset_state, env_state), _pick(may_start, reset_obs, obs)
-    # the scene sampling only on steps where some environment of some seed starts an
-    # episode: a condition that differs along the seed vmap would make the cond a select
-    starting = jax.lax.psum(jnp.any(may_start).astype(jnp.int32), SEED_AXIS) > 0
-    env_state, obs = jax.lax.cond(starting, reset, lambda *state: state, env_state, obs)
+    envs = jnp.arange(E)
+    slot = (state.episode + 1) % spec.rows
+    scene_state, scene_obs = jax.tree.map(lambda x: x[slot, envs], state.scenes)
+    env_state = _pick(may_start, scene_state, env_state)
+    obs = _pick(may_start, scene_obs, obs)
     episode = state.episode + may_start
     ep = state.episodes
     ep = ep.replace(obs=ep.obs.at[episode % spec.rows, jnp.where(may_start, 0, T + 1),
-                                  jnp.arange(E)].set(obs, mode="drop"))
+                                  envs].set(obs, mode="drop"))
     state = state.replace(
         episodes=ep, episode=episode,
         plans=state.plans.replace(active=state.plans.active & ~may_start[:, None]),
@@ -593,7 +602,10 @@ def finish(spec: RolloutSpec, carry: TrainCarry, cycle):
                             finite=state.finite)
     counts = (state.hf_steps, jnp.sum(ep.from_plan, dtype=jnp.int32), state.gated_out)
     reached = jnp.mean(jnp.any(ep.arrived, axis=0))  # vehicles that arrived at least once
+    # every environment has started its episodes up to `cycle`, and the ones after it (at
+    # most K of them before the next finish) take these
     state = state.replace(hf_steps=jnp.int32(0), gated_out=jnp.int32(0),
+                          scenes=_draw_scenes(spec, jax.random.fold_in(carry.key, 1)),
                           reached=REACHED_AVERAGE * state.reached
                           + (1 - REACHED_AVERAGE) * reached)
     return carry.replace(env_steps=carry.env_steps + T, explore=state), trajectory, counts
@@ -733,7 +745,7 @@ def _run_chunk(seed: SeedRollout, run_ahead: int, traces: Counter, carry: TrainC
     traces["chunk"] += 1
     last_episode = cycle + run_ahead
     params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
-    seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes, axis_name=SEED_AXIS)
+    seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
     loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
             carry.explore)
     loop = jax.lax.while_loop(
