@@ -78,7 +78,8 @@ actor (`mfsjax.train.train`'s actor.msgpack) both start from instead of a fresh 
                 return carry
             one = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
             params = jax.tree.map(lambda x: x[None], load_expert(str(actor), one))
-            return carry.replace(agent=carry.agent.replace(actor_params=params))
+            # placed like the trainer's carry, or the first cycle compiles again for it
+            return trainer.shard(carry.replace(agent=carry.agent.replace(actor_params=params)))
 
         runners[method] = (init, cycle, solver)
     return runners

@@ -18,7 +18,9 @@ the replay buffer at the rewind instead). A cycle is one episode of every enviro
 (steps_per_cycle = max_steps) and stores exactly steps_per_cycle transitions per environment
 when all have finished it. An environment done early runs ahead into its next episodes (up
 to `run_ahead` of them; the buffer holds run_ahead + 1 episodes), so at large E a cycle lasts
-about as long as the average environment needs rather than the slowest. The rollout's state
+about as long as the average environment needs rather than the slowest. The first scenes of
+the run_ahead + 1 episodes an environment may start before the next cycle ends are drawn when
+a cycle ends, so no step samples scenes. The rollout's state
 (`MFSState`: episode buffers, history, plans) is the TrainCarry's `explore` field, so
 checkpoints hold it and a resumed run continues exactly. `mfs_explorer` and `expert_explorer`
 are the two methods' `Explorer`s for the training loop.
