@@ -4,10 +4,10 @@
 # time limit, JSON and the card's name into $OUT (default benchmarks/results/gpu). Needs JAX for
 # CUDA (pip install -U "jax[cuda12]"); it refuses to run on a CPU backend.
 set -u
-out=${OUT:-benchmarks/results/gpu}
-mkdir -p "$out"
 python -c "import jax, sys; sys.exit(jax.default_backend() != 'gpu')" \
   || { echo "no GPU backend: jax.default_backend() is not 'gpu'"; exit 1; }
+out=${OUT:-benchmarks/results/gpu}
+mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt"
 timeout 100 python -m benchmarks.sim_bench --envs 4096 --no-numpy --no-fidelity-cost \
   --out "$out/sim_bench.json"
