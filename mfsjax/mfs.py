@@ -69,7 +69,7 @@ from mfsjax.puzzle import (
     solve_many,
 )
 from mfsjax.puzzle.mixer import step_plans
-from mfsjax.rollout import ExploreParams, Explorer, TrainCarry, Trajectory
+from mfsjax.rollout import ExploreParams, Explorer, TrainCarry, Trajectory, carry_jit
 from mfsjax.sac import SAC, Transition, buffer_add
 from mfsjax.tally import Tally
 from mfsjax.validation import ConfigError, checker, is_int
@@ -725,17 +725,13 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
     traces = Counter()
     seed = make_seed_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
                              traces, cycles)
-    keep = (lambda carry: carry) if constrain is None else constrain
-    first_kept = lambda fn: lambda *args: (lambda out: (keep(out[0]),) + out[1:])(fn(*args))
     chunk = functools.partial(_run_chunk, seed, mfs_cfg.run_ahead, traces)
     return MFS(
         seed=seed, init=jax.jit(jax.vmap(seed.init)),
-        chunk=jax.jit(first_kept(chunk), donate_argnums=0),
-        resolve=jax.jit(lambda carry, d: keep(jax.vmap(seed.resolve)(carry, d)),
-                        donate_argnums=0),
+        chunk=carry_jit(chunk, constrain),
+        resolve=carry_jit(jax.vmap(seed.resolve), constrain),
         paused_puzzles=jax.jit(jax.vmap(seed.paused_puzzles)),
-        finish=jax.jit(first_kept(jax.vmap(seed.finish, in_axes=(0, None))),
-                       donate_argnums=0),
+        finish=carry_jit(jax.vmap(seed.finish, in_axes=(0, None)), constrain),
         mfs_cfg=mfs_cfg, expert=expert, horizon=mfs_cfg.plan_horizon(env.cfg.max_steps),
         num_envs=num_envs, traces=traces)
 

@@ -36,6 +36,18 @@ class TrainCarry:
     explore: Any = None  # methods mfs and expert: the MFS rollout's state (mfsjax.mfs.MFSState)
 
 
+
+def carry_jit(fn: Callable, constrain: Callable | None = None) -> Callable:
+    """fn(carry, ...) -> carry or (carry, ...), jitted with the carry donated and, with
+    `constrain`, the carry out held to the trainer's sharding."""
+    if constrain is None:
+        return jax.jit(fn, donate_argnums=0)
+
+    def run(carry, *args):
+        out = fn(carry, *args)
+        return (constrain(out[0]),) + tuple(out[1:]) if isinstance(out, tuple) else constrain(out)
+    return jax.jit(run, donate_argnums=0)
+
 class Trajectory(NamedTuple):
     """What a rollout of T steps in E environments saw (leading (T, E) axes): a cycle's
     transitions to store, or an evaluation's episodes."""

@@ -41,6 +41,7 @@ from mfsjax.rollout import (
     Explorer,
     TrainCarry,
     Trajectory,
+    carry_jit,
     explore_policy,
     make_policy_rollout,
     sac_explorer,
@@ -255,13 +256,7 @@ def _seeded(constrain: Callable, fn: Callable, carry_out: bool = True, in_axes=0
     """fn of one seed, vmapped over seeds and jitted; with carry_out its first argument and
     output are a TrainCarry, donated and constrained to the carry's sharding."""
     batched = jax.vmap(fn, in_axes=in_axes, axis_name=SEED_AXIS)
-    if not carry_out:
-        return jax.jit(batched)
-
-    def run(carry, *args):
-        out = batched(carry, *args)
-        return (constrain(out[0]),) + out[1:] if isinstance(out, tuple) else constrain(out)
-    return jax.jit(run, donate_argnums=0)
+    return carry_jit(batched, constrain) if carry_out else jax.jit(batched)
 
 
 def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
@@ -376,7 +371,7 @@ def seed_keys(train_cfg: TrainConfig):
 def raise_if_nonfinite_epoch(outputs: EpochOutputs, first_cycle: int) -> None:
     """A device epoch's first non-finite action or update (cycle by cycle, actions first, as
     the host loop checks them), reported as `raise_if_nonfinite_actions` and
-    `raise_if_nonfinite_updates` do; one fetch of the flags when all is finite."""
+    `raise_if_nonfinite_updates` do; outputs: the epoch's, fetched to the host once."""
     flags = (outputs.finite,) + (() if outputs.update_metrics is None
                                  else (outputs.update_metrics.finite,))
     if all(np.asarray(flag).all() for flag in flags):
@@ -531,8 +526,8 @@ def _run_epoch(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
     first_cycle = (epoch - 1) * train_cfg.eval_every
     if explorer.run_epoch is not None:  # the whole epoch on the device, one host wait
         carry, tally, outputs = explorer.run_epoch(carry, tally)
-        raise_if_nonfinite_epoch(outputs, first_cycle)
         host = jax.device_get(outputs)
+        raise_if_nonfinite_epoch(host, first_cycle)
         cycles = range(train_cfg.eval_every)
         cycle_records = [jax.tree.map(lambda x: x[i], host.cycle_metrics) for i in cycles]
         update_records = [] if host.update_metrics is None else [
