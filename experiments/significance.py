@@ -1,0 +1,171 @@
+"""Is an HF saving more than seed noise? A permutation test of the saving, and SAC against itself.
+
+data_cost's bootstrap interval resamples each method's seeds with replacement. The saving is
+read where a mean curve first crosses a threshold, so on a flat, noisy top that interval is
+wide and ragged. The permutation test asks the question directly: shuffle the sac and method
+labels over the pooled seeds (keeping both group sizes) and count how often the saving is at
+least the observed one. That share is the one-sided p-value, with the +1 correction so that
+it is never 0. The placebo splits SAC's own seeds into two disjoint groups of a run's size
+and reports the savings SAC "makes" against itself. The seeds are pooled over the runs given,
+with repeated runs dropped. This is the yardstick's noise floor.
+
+    python -m experiments.significance docs/results/authors16.json docs/results/authors.json \
+        --fractions 1 0.9 0.75 0.5 0.25 --out docs/results/significance.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments.data_cost import PAPER, saving
+from experiments.tables import markdown_table
+
+CHUNK = 2000  # permutations evaluated together: (epochs, CHUNK, seeds) arrays
+
+
+def _finite(x) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _savings(scores, hf, groups_a, groups_b, fraction: float) -> np.ndarray:
+    """The saving of group b against group a (as sac) for each row of seed indices."""
+    parts = [saving(scores[:, groups_a[k:k + CHUNK]], hf[:, groups_a[k:k + CHUNK]],
+                    scores[:, groups_b[k:k + CHUNK]], hf[:, groups_b[k:k + CHUNK]], fraction)
+             for k in range(0, len(groups_a), CHUNK)]
+    samples = np.concatenate(parts)
+    return samples[~np.isnan(samples)]  # drop draws whose "sac" never reaches the threshold
+
+
+def _null_range(samples: np.ndarray, confidence: float) -> tuple[float | None, float | None]:
+    tail = (1 - confidence) / 2
+    low, high = np.quantile(samples, [tail, 1 - tail], method="inverted_cdf")
+    return _finite(low), _finite(high)
+
+
+def permutation_test(sac_scores, sac_hf, scores, hf, fraction: float, draws: int = 10_000,
+                     confidence: float = 0.95, seed: int = 0) -> dict:
+    """The saving at `fraction`, its one-sided permutation p-value and the central range of
+    the savings under shuffled labels. Arrays (epochs, seeds); the groups may differ in size."""
+    sac_scores, sac_hf, scores, hf = (np.asarray(a, float) for a in (sac_scores, sac_hf,
+                                                                     scores, hf))
+    n_sac = sac_scores.shape[1]
+    pooled_scores = np.concatenate([sac_scores, scores], axis=1)
+    pooled_hf = np.concatenate([sac_hf, hf], axis=1)
+    order = np.argsort(np.random.default_rng(seed).random((draws, pooled_scores.shape[1])), 1)
+    null = _savings(pooled_scores, pooled_hf, order[:, :n_sac], order[:, n_sac:], fraction)
+    observed = float(saving(sac_scores, sac_hf, scores, hf, fraction))
+    low, high = _null_range(null, confidence)
+    return {"fraction": fraction, "saving": _finite(observed),
+            "p_value": float((1 + np.sum(null >= observed)) / (1 + len(null))),
+            "null_low": low, "null_high": high, "draws": len(null)}
+
+
+def placebo(scores, hf, group: int, fraction: float, draws: int = 10_000,
+            confidence: float = 0.95, at_least: float = PAPER["saving"][1.0],
+            seed: int = 0) -> dict:
+    """SAC against itself: the saving of one random group of `group` seeds against another,
+    disjoint one, both drawn from scores, hf (epochs, seeds); its median, central range and
+    the share of draws that save at least `at_least`."""
+    scores, hf = np.asarray(scores, float), np.asarray(hf, float)
+    if not 1 <= group <= scores.shape[1] // 2:
+        raise ValueError(f"group {group} is invalid: allowed 1 to {scores.shape[1] // 2} "
+                         f"(two disjoint groups of the {scores.shape[1]} pooled seeds)")
+    order = np.argsort(np.random.default_rng(seed).random((draws, scores.shape[1])), 1)
+    null = _savings(scores, hf, order[:, :group], order[:, group:2 * group], fraction)
+    low, high = _null_range(null, confidence)
+    return {"fraction": fraction, "group": group,
+            "median": _finite(np.quantile(null, 0.5, method="inverted_cdf")),
+            "low": low, "high": high, "at_least": at_least,
+            "share_at_least": float(np.mean(null >= at_least)), "draws": len(null)}
+
+
+def pooled_sac(runs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(epochs, seeds) scores and HF samples of every run's sac, each distinct run once (the
+    variants of an ablation share one sac run)."""
+    seen, scores, hf = set(), [], []
+    for results in runs:
+        sac = results["methods"]["sac"]
+        key = tuple(sac["final_score_by_seed"])
+        if key not in seen:
+            seen.add(key)
+            scores.append(np.asarray(sac["scores"], float))
+            hf.append(np.asarray(sac["hf_samples_by_epoch"], float))
+    if len({s.shape[0] for s in scores}) != 1:
+        raise ValueError("the runs' sac have different numbers of epochs: pool one protocol")
+    return np.concatenate(scores, axis=1), np.concatenate(hf, axis=1)
+
+
+def analyse(named_runs: dict[str, dict], fractions, draws: int, group: int | None,
+            confidence: float = 0.95) -> dict:
+    """name -> method -> [permutation_test at each fraction], and the placebo over the pooled
+    sac seeds (group: the placebo's group size, by default the smallest run's sac)."""
+    tests = {}
+    for name, results in named_runs.items():
+        sac = results["methods"]["sac"]
+        tests[name] = {method: [permutation_test(sac["scores"], sac["hf_samples_by_epoch"],
+                                                 m["scores"], m["hf_samples_by_epoch"], f,
+                                                 draws, confidence) for f in fractions]
+                       for method, m in results["methods"].items() if method != "sac"}
+    scores, hf = pooled_sac(list(named_runs.values()))
+    if group is None:
+        group = min(len(r["methods"]["sac"]["final_score_by_seed"]) for r in named_runs.values())
+    return {"permutation": tests, "pooled_sac_seeds": scores.shape[1],
+            "placebo": [placebo(scores, hf, group, f, draws, confidence) for f in fractions]}
+
+
+def tables(analysis: dict, fractions) -> str:
+    fmt = lambda x: "-" if x is None else f"{x:.1%}"
+    lines = [[name, method, *(f"{fmt(t['saving'])} (p = {t['p_value']:.3g}; null "
+                              f"[{fmt(t['null_low'])}, {fmt(t['null_high'])}])" for t in row)]
+             for name, methods in analysis["permutation"].items()
+             for method, row in methods.items()]
+    first = markdown_table(["run", "method", *(f"saved at {f:.0%}" for f in fractions)], lines)
+    rows = [[f"{p['fraction']:.0%}", fmt(p["median"]), f"[{fmt(p['low'])}, {fmt(p['high'])}]",
+             f"{p['share_at_least']:.2%}"] for p in analysis["placebo"]]
+    at_least = analysis["placebo"][0]["at_least"]
+    second = markdown_table([f"sac vs sac ({analysis['placebo'][0]['group']} seeds each, "
+                             f"{analysis['pooled_sac_seeds']} pooled)", "median saving",
+                             "95% of draws", f"draws saving >= {at_least:.0%}"], rows)
+    return f"{first}\n\n{second}"
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description="permutation tests of data_cost savings")
+    parser.add_argument("results", type=Path, nargs="+", help="data_cost results.json files")
+    parser.add_argument("--fractions", type=float, nargs="+", default=[1.0, 0.9])
+    parser.add_argument("--draws", type=int, default=10_000, help="permutations per test")
+    parser.add_argument("--group", type=int, default=None,
+                        help="seeds per placebo group (default: the smallest run's sac)")
+    parser.add_argument("--out", type=Path, default=None, help="write the analysis as JSON")
+    args = parser.parse_args(argv)
+    for path in args.results:
+        if not path.is_file():
+            parser.error(f"{path} is invalid: allowed a data_cost run's results.json")
+    bad = [f for f in args.fractions if not 0 < f <= 1]
+    if bad:
+        parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
+    if args.draws < 1:
+        parser.error(f"--draws {args.draws} is invalid: allowed >= 1")
+    runs = {path.stem: json.loads(path.read_text()) for path in args.results}
+    missing = [name for name, r in runs.items() if "sac" not in r["methods"]]
+    if missing:
+        parser.error(f"{missing} is invalid: allowed results that hold a sac run")
+    try:
+        analysis = analyse(runs, args.fractions, args.draws, args.group)
+    except ValueError as error:
+        parser.error(str(error))
+    if args.out is not None:
+        words = sys.argv[1:] if argv is None else argv
+        command = " ".join(["python -m experiments.significance", *map(str, words)])
+        args.out.write_text(json.dumps({"command": command, **analysis}, indent=2))
+    print(tables(analysis, args.fractions))
+
+
+if __name__ == "__main__":
+    main()
