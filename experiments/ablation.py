@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.data_cost import resummarise
+from experiments.data_cost import check_arguments, resummarise
 from experiments.tables import markdown_table
 
 
@@ -68,12 +68,7 @@ def main(argv=None) -> None:
     parser.add_argument("--resamples", type=int, default=10_000)
     parser.add_argument("--plot", type=Path, default=None, help="a PNG of the curves")
     args = parser.parse_args(argv)
-    for path in args.results:
-        if not path.is_file():
-            parser.error(f"{path} is invalid: allowed a data_cost run's results.json")
-    bad = [f for f in args.fractions if not 0 < f <= 1]
-    if bad:
-        parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
+    check_arguments(parser, args.results, args.fractions)
     header = ["run", "method", "final score",
               *(f"saved at {f:.0%} (simulated / stored)" for f in args.fractions),
               "LF samples (ours / as authors)", "puzzles found / gated out / solved",

@@ -308,6 +308,17 @@ def combine(results: dict, other: dict) -> dict:
     return {**results, "methods": {m: methods[m] for m in order}}
 
 
+def check_arguments(parser: argparse.ArgumentParser, paths, fractions) -> None:
+    """Exit with the parser's one-line error on a results path that is not a file or a
+    fraction outside (0, 1] (the commands that read data_cost results share these)."""
+    for path in paths:
+        if path is not None and not path.is_file():
+            parser.error(f"{path} is invalid: allowed a data_cost run's results.json")
+    bad = [f for f in fractions if not 0 < f <= 1]
+    if bad:
+        parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
+
+
 def main(argv=None) -> None:
     """python -m experiments.data_cost RESULTS.json --fractions 0.5 0.75: the savings of a
     finished run at other fractions of SAC's final score, printed; --with OTHER.json adds the
@@ -320,12 +331,7 @@ def main(argv=None) -> None:
     parser.add_argument("--with", dest="other", type=Path, help="another run's results.json")
     parser.add_argument("--out", type=Path, help="write the (combined) results here")
     args = parser.parse_args(argv)
-    bad = [f for f in args.fractions if not 0 < f <= 1]
-    if bad:
-        parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
-    for path in (args.results, args.other):
-        if path is not None and not path.is_file():
-            parser.error(f"{path} is invalid: allowed a data_cost run's results.json")
+    check_arguments(parser, (args.results, args.other), args.fractions)
     results = json.loads(args.results.read_text())
     if args.other is not None:
         try:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.data_cost import PAPER, saving
+from experiments.data_cost import PAPER, check_arguments, saving
 from experiments.tables import markdown_table
 
 CHUNK = 2000  # permutations evaluated together: (epochs, CHUNK, seeds) arrays
@@ -144,12 +144,7 @@ def main(argv=None) -> None:
                         help="seeds per placebo group (default: the smallest run's sac)")
     parser.add_argument("--out", type=Path, default=None, help="write the analysis as JSON")
     args = parser.parse_args(argv)
-    for path in args.results:
-        if not path.is_file():
-            parser.error(f"{path} is invalid: allowed a data_cost run's results.json")
-    bad = [f for f in args.fractions if not 0 < f <= 1]
-    if bad:
-        parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
+    check_arguments(parser, args.results, args.fractions)
     if args.draws < 1:
         parser.error(f"--draws {args.draws} is invalid: allowed >= 1")
     runs = {path.stem: json.loads(path.read_text()) for path in args.results}
