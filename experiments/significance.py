@@ -104,7 +104,8 @@ def pooled_sac(runs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
 def analyse(named_runs: dict[str, dict], fractions, draws: int, group: int | None,
             confidence: float = 0.95) -> dict:
     """name -> method -> [permutation_test at each fraction], and the placebo over the pooled
-    sac seeds (group: the placebo's group size, by default the smallest run's sac)."""
+    sac seeds (group: the placebo's group size, by default the smallest run's sac, or half
+    the pooled seeds where they are fewer)."""
     tests = {}
     for name, results in named_runs.items():
         sac = results["methods"]["sac"]
@@ -114,7 +115,9 @@ def analyse(named_runs: dict[str, dict], fractions, draws: int, group: int | Non
                        for method, m in results["methods"].items() if method != "sac"}
     scores, hf = pooled_sac(list(named_runs.values()))
     if group is None:
-        group = min(len(r["methods"]["sac"]["final_score_by_seed"]) for r in named_runs.values())
+        smallest = min(len(r["methods"]["sac"]["final_score_by_seed"])
+                       for r in named_runs.values())
+        group = min(smallest, scores.shape[1] // 2)
     return {"permutation": tests, "pooled_sac_seeds": scores.shape[1],
             "placebo": [placebo(scores, hf, group, f, draws, confidence) for f in fractions]}
 
@@ -141,7 +144,8 @@ def main(argv=None) -> None:
     parser.add_argument("--fractions", type=float, nargs="+", default=[1.0, 0.9])
     parser.add_argument("--draws", type=int, default=10_000, help="permutations per test")
     parser.add_argument("--group", type=int, default=None,
-                        help="seeds per placebo group (default: the smallest run's sac)")
+                        help="seeds per placebo group (default: the smallest run's sac, at most "
+                        "half the pooled seeds)")
     parser.add_argument("--out", type=Path, default=None, help="write the analysis as JSON")
     args = parser.parse_args(argv)
     check_arguments(parser, args.results, args.fractions)

@@ -89,6 +89,8 @@ def test_command_pools_each_sac_once_and_writes_its_analysis(tmp_path, capsys):
     assert analysis["permutation"]["a"]["mfs"][0]["p_value"] < 0.05
     assert "(4 seeds each, 12 pooled)" in printed
     assert analysis["command"].endswith("--out " + str(out))
+    significance.main([str(a), str(b), "--fractions", "0.5", "--draws", "50"])
+    assert "(4 seeds each, 8 pooled)" in capsys.readouterr().out  # one sac run: halves
 
 
 def test_command_rejects_bad_input_with_the_field_named(tmp_path, capsys):
