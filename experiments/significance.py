@@ -11,6 +11,9 @@ with repeated runs dropped. This is the yardstick's noise floor.
 
     python -m experiments.significance docs/results/authors16.json docs/results/authors.json \
         --fractions 1 0.9 0.75 0.5 0.25 --out docs/results/significance.json
+
+--pool tests each method once on the seeds of all the runs given, side by side: pass runs of
+one variant only (replicates with other seeds), as each method's seeds are joined by name.
 """
 
 from __future__ import annotations
@@ -85,20 +88,25 @@ def placebo(scores, hf, group: int, fraction: float, draws: int = 10_000,
             "share_at_least": float(np.mean(null >= at_least)), "draws": len(null)}
 
 
-def pooled_sac(runs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """(epochs, seeds) scores and HF samples of every run's sac, each distinct run once (the
-    variants of an ablation share one sac run)."""
-    seen, scores, hf = set(), [], []
+def pool(runs: list[dict]) -> dict:
+    """method -> {scores, hf_samples_by_epoch, final_score_by_seed} with the seeds of every
+    run that holds the method side by side, each distinct run once (the variants of an
+    ablation share one sac run). The runs must share a protocol's epochs."""
+    pooled, seen = {}, set()
     for results in runs:
-        sac = results["methods"]["sac"]
-        key = tuple(sac["final_score_by_seed"])
-        if key not in seen:
+        for method, m in results["methods"].items():
+            key = (method, tuple(m["final_score_by_seed"]))
+            if key in seen:
+                continue
             seen.add(key)
-            scores.append(np.asarray(sac["scores"], float))
-            hf.append(np.asarray(sac["hf_samples_by_epoch"], float))
-    if len({s.shape[0] for s in scores}) != 1:
-        raise ValueError("the runs' sac have different numbers of epochs: pool one protocol")
-    return np.concatenate(scores, axis=1), np.concatenate(hf, axis=1)
+            into = pooled.setdefault(method, {"scores": [], "hf_samples_by_epoch": []})
+            into["scores"].append(np.asarray(m["scores"], float))
+            into["hf_samples_by_epoch"].append(np.asarray(m["hf_samples_by_epoch"], float))
+    if len({s.shape[0] for m in pooled.values() for s in m["scores"]}) != 1:
+        raise ValueError("the runs have different numbers of epochs: pool one protocol")
+    joined = {method: {key: np.concatenate(parts, axis=1) for key, parts in m.items()}
+              for method, m in pooled.items()}
+    return {method: {**m, "final_score_by_seed": m["scores"][-1]} for method, m in joined.items()}
 
 
 def analyse(named_runs: dict[str, dict], fractions, draws: int, group: int | None,
@@ -113,7 +121,8 @@ def analyse(named_runs: dict[str, dict], fractions, draws: int, group: int | Non
                                                  m["scores"], m["hf_samples_by_epoch"], f,
                                                  draws, confidence) for f in fractions]
                        for method, m in results["methods"].items() if method != "sac"}
-    scores, hf = pooled_sac(list(named_runs.values()))
+    sac = pool(list(named_runs.values()))["sac"]
+    scores, hf = sac["scores"], sac["hf_samples_by_epoch"]
     if group is None:
         smallest = min(len(r["methods"]["sac"]["final_score_by_seed"])
                        for r in named_runs.values())
@@ -146,6 +155,8 @@ def main(argv=None) -> None:
     parser.add_argument("--group", type=int, default=None,
                         help="seeds per placebo group (default: the smallest run's sac, at most "
                         "half the pooled seeds)")
+    parser.add_argument("--pool", action="store_true",
+                        help="test each method on the seeds of all the runs together")
     parser.add_argument("--out", type=Path, default=None, help="write the analysis as JSON")
     args = parser.parse_args(argv)
     check_arguments(parser, args.results, args.fractions)
@@ -156,6 +167,8 @@ def main(argv=None) -> None:
     if missing:
         parser.error(f"{missing} is invalid: allowed results that hold a sac run")
     try:
+        if args.pool:
+            runs = {"pooled": {"methods": pool(list(runs.values()))}}
         analysis = analyse(runs, args.fractions, args.draws, args.group)
     except ValueError as error:
         parser.error(str(error))

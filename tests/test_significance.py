@@ -106,3 +106,23 @@ def test_command_rejects_bad_input_with_the_field_named(tmp_path, capsys):
         with pytest.raises(SystemExit):
             significance.main(argv)
         assert message in capsys.readouterr().err
+
+
+def test_pool_joins_each_methods_distinct_seeds(tmp_path, capsys):
+    """Two replicates of one variant, the second listed twice: sac 4 + 3 seeds, mfs 4 + 3,
+    and the pooled test is the test of the joined arrays."""
+    rng = np.random.default_rng(3)
+    first = {"sac": group(ramps(10, 4, rng)), "mfs": group(ramps(6, 4, rng))}
+    second = {"sac": group(ramps(10, 3, rng)), "mfs": group(ramps(6, 3, rng))}
+    paths = [results_file(tmp_path / "r1.json", first), results_file(tmp_path / "r2.json", second),
+             results_file(tmp_path / "r2.json", second)]
+    out = tmp_path / "pooled.json"
+    significance.main([*map(str, paths), "--pool", "--fractions", "0.5", "--draws", "200",
+                       "--out", str(out)])
+    analysis = json.loads(out.read_text())
+    assert analysis["pooled_sac_seeds"] == 7 and analysis["placebo"][0]["group"] == 3
+    join = lambda m, i: np.concatenate([first[m][i], second[m][i]], axis=1)
+    expected = significance.permutation_test(join("sac", 0), join("sac", 1), join("mfs", 0),
+                                             join("mfs", 1), 0.5, draws=200)
+    assert analysis["permutation"]["pooled"]["mfs"][0] == expected
+    assert "pooled" in capsys.readouterr().out
