@@ -54,11 +54,16 @@ def plot(paths: list[Path], out: Path) -> None:
             ax.plot(np.mean(m["hf_samples_by_epoch"], axis=1), np.mean(m["scores"], axis=1),
                     label=label, lw=2.5 if method == "sac" else 1.2,
                     color="black" if method == "sac" else None)
-    ax.set_xlabel("HF samples simulated (mean over seeds)")
-    ax.set_ylabel("evaluation score (mean over seeds)")
+    label_score_axes(ax)
+    fig.savefig(out, dpi=120)
+
+
+def label_score_axes(ax, title: str | None = None) -> None:
+    """The axes of a score against HF samples plot: labels, legend and grid."""
+    ax.set(title=title, xlabel="HF samples simulated (mean over seeds)",
+           ylabel="evaluation score (mean over seeds)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.savefig(out, dpi=120)
 
 
 def main(argv=None) -> None:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.ablation import label_score_axes
 from experiments.data_cost import PAPER, check_arguments, saving
 from experiments.tables import markdown_table
 
@@ -147,6 +148,29 @@ def tables(analysis: dict, fractions) -> str:
     return f"{first}\n\n{second}"
 
 
+def plot(named_runs: dict[str, dict], fractions, out: Path) -> None:
+    """Each run's mean score (band: one standard deviation over seeds) against mean HF samples
+    simulated, every method beside its sac, and the thresholds at `fractions` of SAC's final."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(named_runs), figsize=(7 * len(named_runs), 4), squeeze=False,
+                             layout="constrained")
+    for ax, (name, results) in zip(axes[0], named_runs.items()):
+        for method, m in results["methods"].items():
+            scores = np.asarray(m["scores"], float)
+            hf = np.mean(m["hf_samples_by_epoch"], axis=1)
+            mean, std = scores.mean(axis=1), scores.std(axis=1)
+            line, = ax.plot(hf, mean, label=f"{method} ({scores.shape[1]} seeds)",
+                            color="black" if method == "sac" else None)
+            ax.fill_between(hf, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+        final = np.mean(results["methods"]["sac"]["scores"][-1])
+        for f in fractions:
+            ax.axhline(f * final, color="grey", lw=0.6, ls="--")
+        label_score_axes(ax, name)
+    fig.savefig(out, dpi=120)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description="permutation tests of data_cost savings")
     parser.add_argument("results", type=Path, nargs="+", help="data_cost results.json files")
@@ -158,6 +182,8 @@ def main(argv=None) -> None:
     parser.add_argument("--pool", action="store_true",
                         help="test each method on the seeds of all the runs together")
     parser.add_argument("--out", type=Path, default=None, help="write the analysis as JSON")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="a PNG of each run's (or the pool's) curves and thresholds")
     args = parser.parse_args(argv)
     check_arguments(parser, args.results, args.fractions)
     if args.draws < 1:
@@ -176,6 +202,8 @@ def main(argv=None) -> None:
         words = sys.argv[1:] if argv is None else argv
         command = " ".join(["python -m experiments.significance", *map(str, words)])
         args.out.write_text(json.dumps({"command": command, **analysis}, indent=2))
+    if args.plot is not None:
+        plot(runs, args.fractions, args.plot)
     print(tables(analysis, args.fractions))
 
 

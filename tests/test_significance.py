@@ -118,7 +118,8 @@ def test_pool_joins_each_methods_distinct_seeds(tmp_path, capsys):
              results_file(tmp_path / "r2.json", second)]
     out = tmp_path / "pooled.json"
     significance.main([*map(str, paths), "--pool", "--fractions", "0.5", "--draws", "200",
-                       "--out", str(out)])
+                       "--out", str(out), "--plot", str(tmp_path / "pooled.png")])
+    assert (tmp_path / "pooled.png").stat().st_size > 0
     analysis = json.loads(out.read_text())
     assert analysis["pooled_sac_seeds"] == 7 and analysis["placebo"][0]["group"] == 3
     join = lambda m, i: np.concatenate([first[m][i], second[m][i]], axis=1)
