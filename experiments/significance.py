@@ -188,7 +188,9 @@ def main(argv=None) -> None:
     check_arguments(parser, args.results, args.fractions)
     if args.draws < 1:
         parser.error(f"--draws {args.draws} is invalid: allowed >= 1")
-    runs = {path.stem: json.loads(path.read_text()) for path in args.results}
+    stems = [path.stem for path in args.results]
+    name = (lambda path: path.stem) if len(set(stems)) == len(set(args.results)) else str
+    runs = {name(path): json.loads(path.read_text()) for path in args.results}
     missing = [name for name, r in runs.items() if "sac" not in r["methods"]]
     if missing:
         parser.error(f"{missing} is invalid: allowed results that hold a sac run")

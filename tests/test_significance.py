@@ -127,3 +127,17 @@ def test_pool_joins_each_methods_distinct_seeds(tmp_path, capsys):
                                              join("mfs", 1), 0.5, draws=200)
     assert analysis["permutation"]["pooled"]["mfs"][0] == expected
     assert "pooled" in capsys.readouterr().out
+
+
+def test_runs_of_one_file_name_are_told_apart_by_their_paths(tmp_path, capsys):
+    """A sweep's runs are all called results.json: each is still tested, under its path."""
+    rng = np.random.default_rng(4)
+    paths = []
+    for job in ("0", "1"):
+        (tmp_path / job).mkdir()
+        methods = {"sac": group(ramps(10, 3, rng)), "mfs": group(ramps(6, 3, rng))}
+        paths.append(results_file(tmp_path / job / "results.json", methods))
+    out = tmp_path / "sig.json"
+    significance.main([*map(str, paths), "--fractions", "0.5", "--draws", "50", "--out", str(out)])
+    assert set(json.loads(out.read_text())["permutation"]) == set(map(str, paths))
+    assert json.loads(out.read_text())["pooled_sac_seeds"] == 6
