@@ -46,6 +46,11 @@ def _savings(scores, hf, groups_a, groups_b, fraction: float) -> np.ndarray:
     return samples[~np.isnan(samples)]  # drop draws whose "sac" never reaches the threshold
 
 
+def _shuffles(draws: int, seeds: int, seed: int) -> np.ndarray:
+    """(draws, seeds): a random order of the seed indices per draw."""
+    return np.argsort(np.random.default_rng(seed).random((draws, seeds)), axis=1)
+
+
 def _null_range(samples: np.ndarray, confidence: float) -> tuple[float | None, float | None]:
     tail = (1 - confidence) / 2
     low, high = np.quantile(samples, [tail, 1 - tail], method="inverted_cdf")
@@ -61,7 +66,7 @@ def permutation_test(sac_scores, sac_hf, scores, hf, fraction: float, draws: int
     n_sac = sac_scores.shape[1]
     pooled_scores = np.concatenate([sac_scores, scores], axis=1)
     pooled_hf = np.concatenate([sac_hf, hf], axis=1)
-    order = np.argsort(np.random.default_rng(seed).random((draws, pooled_scores.shape[1])), 1)
+    order = _shuffles(draws, pooled_scores.shape[1], seed)
     null = _savings(pooled_scores, pooled_hf, order[:, :n_sac], order[:, n_sac:], fraction)
     observed = float(saving(sac_scores, sac_hf, scores, hf, fraction))
     low, high = _null_range(null, confidence)
@@ -80,7 +85,7 @@ def placebo(scores, hf, group: int, fraction: float, draws: int = 10_000,
     if not 1 <= group <= scores.shape[1] // 2:
         raise ValueError(f"group {group} is invalid: allowed 1 to {scores.shape[1] // 2} "
                          f"(two disjoint groups of the {scores.shape[1]} pooled seeds)")
-    order = np.argsort(np.random.default_rng(seed).random((draws, scores.shape[1])), 1)
+    order = _shuffles(draws, scores.shape[1], seed)
     null = _savings(scores, hf, order[:, :group], order[:, group:2 * group], fraction)
     low, high = _null_range(null, confidence)
     return {"fraction": fraction, "group": group,
