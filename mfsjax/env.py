@@ -68,27 +68,37 @@ class NavigationEnv:
         (the progress part of the reward) and "pose" (n, 3), where each vehicle ended the
         step before respawns and new targets, which `state` already has.
         """
+        one = lambda tree: jax.tree.map(lambda x: x[None], tree)
+        out = self.step_many(key[None], one(state), one(action), params)
+        return jax.tree.map(lambda x: x[0], out)
+
+    def step_many(self, keys, state: EnvState, action, params: SimConfig | None = None):
+        """`step` for E environments (keys (E,), every leaf with a leading E axis): the same
+        outputs as vmap(step), with the respawns' rejection sampling run only for the vehicles
+        that crashed or arrived (most of a step's cost when run for all of them)."""
         cfg = self._config(params)
-        moved, events = sim.step(state.sim, action, cfg)
-        next_sim = respawn(key, moved, events.crashed, events.arrived, cfg)
+        moved, events = jax.vmap(lambda s, a: sim.step(s, a, cfg))(state.sim, action)
+        next_sim = respawn_many(keys, moved, events.crashed, events.arrived, cfg)
         t = state.t + 1
-        obs = sim.observe(next_sim, cfg)
+        obs = jax.vmap(lambda s: sim.observe(s, cfg))(next_sim)
         info = {"crashed": events.crashed, "arrived": events.arrived, "shaping": events.shaping,
                 "pose": moved.pose}
         terminated = jnp.zeros_like(events.crashed)
         return obs, EnvState(sim=next_sim, t=t), events.reward, terminated, t >= cfg.max_steps, info
 
 
-def respawn(key, state: SimState, crashed, arrived, cfg: SimConfig) -> SimState:
-    """New targets for arrived vehicles, new free poses for crashed ones; all active again."""
-    k_target, k_position, k_heading = jax.random.split(key, 3)
+def respawn_many(keys, state: SimState, crashed, arrived, cfg: SimConfig) -> SimState:
+    """New targets for arrived vehicles, new free poses for crashed ones, in E environments
+    (keys (E,), crashed and arrived (E, n)); all active again."""
+    k_target, k_position, k_heading = jnp.moveaxis(
+        jax.vmap(lambda key: jax.random.split(key, 3))(keys), 1, 0)
     gap = sim.scenes.spawn_gap(cfg)
-    position = state.pose[:, :2]
-    target = sim.place_points(k_target, state.target, ~arrived, gap, cfg, anchor=position,
-                              anchor_dist=cfg.min_target_distance)
-    position = sim.place_points(k_position, position, ~crashed, gap, cfg, anchor=target,
-                                anchor_dist=cfg.min_target_distance)
-    heading = jnp.where(crashed, sim.scenes.random_heading(k_heading, cfg.n_vehicles),
-                        state.pose[:, 2])
-    pose = jnp.concatenate([position, heading[:, None]], axis=-1)
+    position = state.pose[..., :2]
+    target = sim.place_points_many(k_target, state.target, ~arrived, gap, cfg, anchor=position,
+                                   anchor_dist=cfg.min_target_distance)
+    position = sim.place_points_many(k_position, position, ~crashed, gap, cfg, anchor=target,
+                                     anchor_dist=cfg.min_target_distance)
+    heading = jax.vmap(lambda key: sim.scenes.random_heading(key, cfg.n_vehicles))(k_heading)
+    heading = jnp.where(crashed, heading, state.pose[..., 2])
+    pose = jnp.concatenate([position, heading[..., None]], axis=-1)
     return SimState(pose=pose, target=target, active=jnp.ones_like(state.active))

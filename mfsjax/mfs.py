@@ -473,7 +473,7 @@ def _act(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs, params, e
                            policy_action)
     history = _pick(running, record(state.history, env_state.sim, env_state.t == 0),
                     state.history)
-    next_obs, next_state, reward, _, _, info = jax.vmap(spec.env.step)(
+    next_obs, next_state, reward, _, _, info = spec.env.step_many(
         jax.random.split(k_step, spec.num_envs), env_state, action)
     return action, from_plan, history, (next_obs, next_state, reward, info)
 

@@ -145,7 +145,7 @@ def make_policy_rollout(env: NavigationEnv, policy: Callable, steps: int,
             env_state, obs = carry
             k_act, k_step, k_reset = jax.random.split(step_key, 3)
             action = policy(params, obs, env_state, k_act)
-            next_obs, next_state, reward, terminated, truncated, info = jax.vmap(env.step)(
+            next_obs, next_state, reward, terminated, truncated, info = env.step_many(
                 jax.random.split(k_step, num_envs), env_state, action)
             ended = jnp.any(truncated)
             if axis_name is not None:

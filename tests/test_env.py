@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mfsjax import sim
-from mfsjax.env import NavigationEnv
+from mfsjax.env import NavigationEnv, respawn_many
 
 ENV = NavigationEnv(sim.SimConfig(n_vehicles=2, max_steps=5))
 step = jax.jit(ENV.step)
@@ -52,6 +52,34 @@ def test_crashed_vehicles_respawn_at_free_spots():
     assert np.abs(pos).max() <= ENV.cfg.arena_half_size
     np.testing.assert_allclose(state.sim.target, [[1.5, 0], [-1.5, 0]])
     assert state.sim.active.all()
+
+
+def respawn_one_by_one(key, state, crashed, arrived, cfg):
+    """One environment's respawn, point after point with place_points."""
+    k_target, k_position, k_heading = jax.random.split(key, 3)
+    gap, near = sim.scenes.spawn_gap(cfg), cfg.min_target_distance
+    position = state.pose[:, :2]
+    target = sim.place_points(k_target, state.target, ~arrived, gap, cfg, anchor=position,
+                              anchor_dist=near)
+    position = sim.place_points(k_position, position, ~crashed, gap, cfg, anchor=target,
+                                anchor_dist=near)
+    heading = jnp.where(crashed, sim.scenes.random_heading(k_heading, cfg.n_vehicles),
+                        state.pose[:, 2])
+    return jnp.concatenate([position, heading[:, None]], axis=-1), target
+
+
+def test_respawns_of_many_environments_are_each_environments_own():
+    cfg = sim.SimConfig(n_vehicles=5)
+    num = 40
+    state = jax.vmap(lambda key: sim.reset(key, cfg))(jax.random.split(jax.random.PRNGKey(7), num))
+    crashed, arrived = jax.random.uniform(jax.random.PRNGKey(8), (2, num, 5)) < 0.3
+    keys = jax.random.split(jax.random.PRNGKey(9), num)
+    pose, target = jax.vmap(lambda *args: respawn_one_by_one(*args, cfg))(
+        keys, state, crashed, arrived)
+    many = jax.jit(lambda *args: respawn_many(*args, cfg))(keys, state, crashed, arrived)
+    np.testing.assert_array_equal(many.pose, pose)
+    np.testing.assert_array_equal(many.target, target)
+    assert many.active.all() and (crashed.any(-1) & arrived.any(-1)).any()
 
 
 def test_time_limit_truncates_without_terminating():

@@ -268,6 +268,25 @@ class TestScenes:
         to_target = np.linalg.norm(np.asarray(random_states.target) - pos, axis=-1)
         assert to_target.min() >= CFG.min_target_distance
 
+    @pytest.mark.parametrize("slots, anchored", [(1, True), (3, False), (None, True)])
+    def test_place_points_many_places_as_place_points_does_scene_by_scene(
+            self, random_states, slots, anchored):
+        """Whatever number of points a pass takes, the positions are the same bit for bit."""
+        num, n = random_states.active.shape
+        keys = jax.random.split(jax.random.PRNGKey(11), num)
+        placed = jax.random.uniform(jax.random.PRNGKey(12), (num, n)) > 0.6
+        placed = placed.at[0].set(False).at[1].set(True)  # all of a scene to place; none
+        points = random_states.pose[..., :2]
+        anchor = random_states.target if anchored else None
+        one = jax.vmap(lambda key, points, placed, anchor: sim.place_points(
+            key, points, placed, 0.6, CFG, anchor=anchor, anchor_dist=0.7))
+        many = jax.jit(lambda *args: sim.place_points_many(
+            *args, 0.6, CFG, anchor=anchor, anchor_dist=0.7, slots=slots))
+        expected = one(keys, points, placed, anchor)
+        np.testing.assert_array_equal(many(keys, points, placed), expected)
+        assert not np.array_equal(expected[~placed], points[~placed])
+        np.testing.assert_array_equal(expected[placed], points[placed])
+
     def test_crossing_paths_interfere(self):
         cfg = CFG.replace(n_vehicles=4)
         state = sim.crossing_scene(jax.random.PRNGKey(0), cfg, jitter=0.0, heading_noise=0.0)

@@ -16,12 +16,19 @@ from mfsjax.sim.numpy_sim import (
     to_numpy,
 )
 from mfsjax.sim.policy import naive_policy, target_in_vehicle_frame
-from mfsjax.sim.scenes import crossing_scene, head_on_scene, make_state, place_points, reset
+from mfsjax.sim.scenes import (
+    crossing_scene,
+    head_on_scene,
+    make_state,
+    place_points,
+    place_points_many,
+    reset,
+)
 from mfsjax.sim.state import SimState, StepInfo
 
 __all__ = [
     "SimConfig", "SimState", "StepInfo", "collisions", "crossing_scene", "head_on_scene",
     "lidar", "make_state", "naive_policy", "np_lidar", "np_make_state", "np_naive_policy",
-    "np_observe", "np_step", "observe", "place_points", "ray_angles", "reset", "step",
-    "target_in_vehicle_frame", "to_numpy", "wrap_angle",
+    "np_observe", "np_step", "observe", "place_points", "place_points_many", "ray_angles",
+    "reset", "step", "target_in_vehicle_frame", "to_numpy", "wrap_angle",
 ]

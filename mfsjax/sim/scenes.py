@@ -32,20 +32,61 @@ def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anc
     Returns the (n, 2) positions.
     """
     n = points.shape[0]
-    low = cfg.arena_half_size - cfg.vehicle_radius
     keys = jax.random.split(key, n)
     for i in range(n):
-        candidates = jax.random.uniform(keys[i], (N_CANDIDATES, 2), minval=-low, maxval=low)
-        gap = jnp.sqrt(jnp.sum((candidates[:, None, :] - points[None, :, :]) ** 2, axis=-1))
         others = placed & (jnp.arange(n) != i)
-        room = jnp.min(jnp.where(others[None, :], gap - min_dist, jnp.inf), axis=-1)
-        if anchor is not None:
-            room = jnp.minimum(room, jnp.linalg.norm(candidates - anchor[i], axis=-1) - anchor_dist)
-        fits = room > 0
-        choice = jnp.where(jnp.any(fits), jnp.argmax(fits), jnp.argmax(room))
-        points = points.at[i].set(jnp.where(placed[i], points[i], candidates[choice]))
+        spot = _free_spot(keys[i], points, others, min_dist, cfg,
+                          None if anchor is None else anchor[i], anchor_dist)
+        points = points.at[i].set(jnp.where(placed[i], points[i], spot))
         placed = placed.at[i].set(True)
     return points
+
+
+def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=None,
+                      anchor_dist=0.0, slots: int | None = None):
+    """`place_points` for E scenes at once (keys (E,), points (E, n, 2), placed (E, n), anchor
+    (E, n, 2)): the same positions bit for bit, but candidates are drawn only for the points
+    to place, not for all E n.
+
+    Each pass places every scene's first unplaced point, up to `slots` of them (default
+    E // 8, at least 1), so a scene's points still go in order; passes repeat until none is
+    left. Cheap when few points move, as in a step's respawns.
+    """
+    num, n = placed.shape
+    slots = min(num, max(1, num // 8) if slots is None else slots)
+    vehicle_keys = jax.vmap(lambda k: jax.random.split(k, n))(keys).reshape(num * n, -1)
+    spot_for = jax.vmap(lambda key, points, others, anchor: _free_spot(
+        key, points, others, min_dist, cfg, anchor, anchor_dist))
+
+    def place_next(carry):
+        points, placed = carry
+        todo = ~placed
+        first = todo & (jnp.cumsum(todo, axis=1) == 1)
+        (rows,) = jnp.nonzero(first.reshape(-1), size=slots, fill_value=num * n)
+        scene, i = rows // n, rows % n  # scene == num for unused slots: their writes drop
+        others = placed[scene] & (jnp.arange(n) != i[:, None])
+        spot = spot_for(vehicle_keys[rows], points[scene], others,
+                        None if anchor is None else anchor[scene, i])
+        return (points.at[scene, i].set(spot, mode="drop"),
+                placed.at[scene, i].set(True, mode="drop"))
+
+    points, _ = jax.lax.while_loop(lambda carry: jnp.any(~carry[1]), place_next,
+                                   (points, placed))
+    return points
+
+
+def _free_spot(key, points, others, min_dist, cfg: SimConfig, anchor, anchor_dist):
+    """One point's position: the first of N_CANDIDATES uniform candidates that keeps min_dist
+    from the `others` (n,) of `points` and anchor_dist from `anchor` (None: no anchor), else
+    the candidate with the most room."""
+    low = cfg.arena_half_size - cfg.vehicle_radius
+    candidates = jax.random.uniform(key, (N_CANDIDATES, 2), minval=-low, maxval=low)
+    gap = jnp.sqrt(jnp.sum((candidates[:, None, :] - points[None, :, :]) ** 2, axis=-1))
+    room = jnp.min(jnp.where(others[None, :], gap - min_dist, jnp.inf), axis=-1)
+    if anchor is not None:
+        room = jnp.minimum(room, jnp.linalg.norm(candidates - anchor, axis=-1) - anchor_dist)
+    fits = room > 0
+    return candidates[jnp.where(jnp.any(fits), jnp.argmax(fits), jnp.argmax(room))]
 
 
 def spawn_gap(cfg: SimConfig) -> float:
