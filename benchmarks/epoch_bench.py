@@ -16,8 +16,10 @@ after a warm-up epoch that compiles:
 - before (with --before PKG): the loop contender on PKG, an importable copy of an older
   mfsjax (every `mfsjax` in it renamed PKG), e.g. the commit before the device epoch.
 
-Prints cycles/s per contender and E, with the 1-minute load average before and after each
-round.
+The replay buffer holds at least one cycle's rows (100 E n). Prints cycles/s per contender
+and E, with the 1-minute load average before and after each round, and writes them as JSON
+(default benchmarks/results/epoch_bench.json, its `cases` one {num_envs, <contender>_cycles_per_s}
+each).
 """
 
 from __future__ import annotations
@@ -25,20 +27,35 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import platform
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.sim_bench import write_report
+
+DEFAULT_OUT = Path(__file__).parent / "results" / "epoch_bench.json"
+
+
+def bench_configs(pkg: str, num_envs: int, cycles: int):
+    """pkg's (TrainConfig, SimConfig, SACConfig) of the benchmark: every cycle acts and
+    updates, and the buffer holds a cycle."""
+    train, sac, sim = (importlib.import_module(f"{pkg}.{name}") for name in ("train", "sac", "sim"))
+    sim_cfg = sim.SimConfig()
+    sac_cfg = sac.SACConfig(warmup_steps=0, buffer_size=max(
+        100_000, 100 * num_envs * sim_cfg.n_vehicles))
+    return train.TrainConfig(method="sac", num_envs=num_envs, eval_every=cycles), sim_cfg, sac_cfg
+
 
 def loop_epoch(pkg: str, num_envs: int, cycles: int):
     """An epoch of `cycles` cycles of pkg's trainer pieces in train's host loop."""
     train = importlib.import_module(f"{pkg}.train")
-    sac = importlib.import_module(f"{pkg}.sac")
-    sim = importlib.import_module(f"{pkg}.sim")
-    train_cfg = train.TrainConfig(method="sac", num_envs=num_envs, eval_every=cycles)
-    trainer = train.make_trainer(train_cfg, sim.SimConfig(), sac.SACConfig(warmup_steps=0))
+    train_cfg, sim_cfg, sac_cfg = bench_configs(pkg, num_envs, cycles)
+    trainer = train.make_trainer(train_cfg, sim_cfg, sac_cfg)
     state = {"carry": trainer.init(train.seed_keys(train_cfg)), "cycle": 0}
     acting = jnp.asarray(False)
 
@@ -59,12 +76,9 @@ def loop_epoch(pkg: str, num_envs: int, cycles: int):
 def device_epoch(num_envs: int, cycles: int):
     """An epoch of `cycles` cycles as `train` runs it for method sac (Explorer.run_epoch)."""
     from mfsjax import train
-    from mfsjax.sac import SACConfig
-    from mfsjax.sim import SimConfig
     from mfsjax.tally import Tally
 
-    train_cfg = train.TrainConfig(method="sac", num_envs=num_envs, eval_every=cycles)
-    sim_cfg, sac_cfg = SimConfig(), SACConfig(warmup_steps=0)
+    train_cfg, sim_cfg, sac_cfg = bench_configs("mfsjax", num_envs, cycles)
     trainer = train.make_trainer(train_cfg, sim_cfg, sac_cfg)
     explorer = train.EXPLORERS["sac"](trainer, train_cfg, sim_cfg, None, sac_cfg)
     state = {"carry": trainer.init(train.seed_keys(train_cfg)), "tally": Tally.zeros(1),
@@ -84,12 +98,13 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--cycles", type=int, default=10, help="cycles per epoch")
     parser.add_argument("--before", default=None, help="an older copy of mfsjax to import")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args()
     makers = {"loop": lambda e: loop_epoch("mfsjax", e, args.cycles),
               "epoch": lambda e: device_epoch(e, args.cycles)}
     if args.before:
         makers = {"before": lambda e: loop_epoch(args.before, e, args.cycles), **makers}
-    epochs, seconds = {}, {}
+    epochs, seconds, loads = {}, {}, [os.getloadavg()[0]]
     for e in args.envs:
         for name, make in makers.items():
             epochs[name, e] = make(e)
@@ -103,15 +118,23 @@ def main() -> None:
                 started = time.perf_counter()
                 epochs[name, e]()
                 seconds[name, e].append(time.perf_counter() - started)
-        print(f"round {r + 1}: load {load:.1f} -> {os.getloadavg()[0]:.1f}; " + ", ".join(
+        loads.append(os.getloadavg()[0])
+        print(f"round {r + 1}: load {load:.1f} -> {loads[-1]:.1f}; " + ", ".join(
             f"{name} E={e} {args.cycles / seconds[name, e][-1]:.2f}" for e in args.envs
             for name in makers) + " cycles/s")
+    rate = {key: args.cycles * len(times) / np.sum(times) for key, times in seconds.items()}
     print("| E | " + " | ".join(f"{name} cycles/s" for name in makers) + " |")
     print("| --- |" + " --- |" * len(makers))
     for e in args.envs:
-        print(f"| {e} | " + " | ".join(
-            f"{args.cycles * len(seconds[name, e]) / np.sum(seconds[name, e]):.2f}"
-            for name in makers) + " |")
+        print(f"| {e} | " + " | ".join(f"{rate[name, e]:.2f}" for name in makers) + " |")
+    write_report(args.out, {
+        "command": "python -m benchmarks.epoch_bench " + " ".join(sys.argv[1:]),
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+        "jax": jax.__version__, "cycles_per_epoch": args.cycles, "before": args.before,
+        "load_average": loads,
+        "cases": [{"num_envs": e, **{f"{name}_cycles_per_s": rate[name, e] for name in makers},
+                   **{f"{name}_round_cycles_per_s": [args.cycles / t for t in seconds[name, e]]
+                      for name in makers}} for e in args.envs]})
 
 
 if __name__ == "__main__":

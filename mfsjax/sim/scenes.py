@@ -54,9 +54,8 @@ def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=Non
     """
     num, n = placed.shape
     slots = min(num, max(1, num // 8) if slots is None else slots)
-    vehicle_keys = jax.vmap(lambda k: jax.random.split(k, n))(keys).reshape(num * n, -1)
-    spot_for = jax.vmap(lambda key, points, others, anchor: _free_spot(
-        key, points, others, min_dist, cfg, anchor, anchor_dist))
+    spot_for = jax.vmap(lambda key, i, points, others, anchor: _free_spot(
+        jax.random.split(key, n)[i], points, others, min_dist, cfg, anchor, anchor_dist))
 
     def place_next(carry):
         points, placed = carry
@@ -65,7 +64,7 @@ def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=Non
         (rows,) = jnp.nonzero(first.reshape(-1), size=slots, fill_value=num * n)
         scene, i = rows // n, rows % n  # scene == num for unused slots: their writes drop
         others = placed[scene] & (jnp.arange(n) != i[:, None])
-        spot = spot_for(vehicle_keys[rows], points[scene], others,
+        spot = spot_for(keys[scene], i, points[scene], others,
                         None if anchor is None else anchor[scene, i])
         return (points.at[scene, i].set(spot, mode="drop"),
                 placed.at[scene, i].set(True, mode="drop"))
