@@ -77,13 +77,16 @@ def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=Non
 def _free_spot(key, points, others, min_dist, cfg: SimConfig, anchor, anchor_dist):
     """One point's position: the first of N_CANDIDATES uniform candidates that keeps min_dist
     from the `others` (n,) of `points` and anchor_dist from `anchor` (None: no anchor), else
-    the candidate with the most room."""
+    the candidate with the most room. Coordinates are kept apart, candidates along the last
+    axis, which XLA vectorises (a last axis of 2 coordinates it does not)."""
     low = cfg.arena_half_size - cfg.vehicle_radius
     candidates = jax.random.uniform(key, (N_CANDIDATES, 2), minval=-low, maxval=low)
-    gap = jnp.sqrt(jnp.sum((candidates[:, None, :] - points[None, :, :]) ** 2, axis=-1))
-    room = jnp.min(jnp.where(others[None, :], gap - min_dist, jnp.inf), axis=-1)
+    cx, cy = candidates[:, 0], candidates[:, 1]
+    distance = lambda x, y: jnp.sqrt((cx - x) ** 2 + (cy - y) ** 2)
+    gap = distance(points[:, :1], points[:, 1:])  # (n, N_CANDIDATES)
+    room = jnp.min(jnp.where(others[:, None], gap - min_dist, jnp.inf), axis=0)
     if anchor is not None:
-        room = jnp.minimum(room, jnp.linalg.norm(candidates - anchor, axis=-1) - anchor_dist)
+        room = jnp.minimum(room, distance(anchor[0], anchor[1]) - anchor_dist)
     fits = room > 0
     return candidates[jnp.where(jnp.any(fits), jnp.argmax(fits), jnp.argmax(room))]
 
