@@ -69,14 +69,7 @@ from mfsjax.puzzle import (
     solve_many,
 )
 from mfsjax.puzzle.mixer import step_plans
-from mfsjax.rollout import (
-    ExploreParams,
-    Explorer,
-    TrainCarry,
-    Trajectory,
-    carry_jit,
-    seed_map,
-)
+from mfsjax.rollout import ExploreParams, Explorer, TrainCarry, Trajectory, carry_jit
 from mfsjax.sac import SAC, Transition, buffer_add
 from mfsjax.tally import Tally
 from mfsjax.validation import ConfigError, checker, is_int
@@ -719,11 +712,11 @@ class MFS(NamedTuple):
 
 def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
              sac: SAC | None = None, expert: bool = False, cycles: int = 1,
-             constrain: Callable | None = None, seeds: int | None = None) -> MFS:
-    """Jit and map over seeds (`seed_map`; seeds: the run's number, None: any) the functions
-    of `make_seed_rollout` (expert: act with sac.act_mean of the expert's parameters instead
-    of plans; cycles: the run's, for the search gate; constrain: the trainer's carry -> carry
-    sharding constraint, applied to every carry out).
+             constrain: Callable | None = None) -> MFS:
+    """Jit and vmap over seeds the functions of `make_seed_rollout` (expert: act with
+    sac.act_mean of the expert's parameters instead of plans; cycles: the run's, for the
+    search gate; constrain: the trainer's carry -> carry sharding constraint, applied to
+    every carry out).
 
     A chunk's while loop runs outside the vmap over seeds, each seed's step masking itself
     once it is done: a vmapped while loop would select between the old and the new carry every
@@ -732,26 +725,25 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
     traces = Counter()
     seed = make_seed_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
                              traces, cycles)
-    seeded = lambda fn, *axes: seed_map(fn, seeds, (0,) + axes if axes else 0)
-    chunk = functools.partial(_run_chunk, seed, seeded, mfs_cfg.run_ahead, traces)
+    chunk = functools.partial(_run_chunk, seed, mfs_cfg.run_ahead, traces)
     return MFS(
-        seed=seed, init=jax.jit(seeded(seed.init)),
+        seed=seed, init=jax.jit(jax.vmap(seed.init)),
         chunk=carry_jit(chunk, constrain),
-        resolve=carry_jit(seeded(seed.resolve), constrain),
-        paused_puzzles=jax.jit(seeded(seed.paused_puzzles)),
-        finish=carry_jit(seeded(seed.finish, None), constrain),
+        resolve=carry_jit(jax.vmap(seed.resolve), constrain),
+        paused_puzzles=jax.jit(jax.vmap(seed.paused_puzzles)),
+        finish=carry_jit(jax.vmap(seed.finish, in_axes=(0, None)), constrain),
         mfs_cfg=mfs_cfg, expert=expert, horizon=mfs_cfg.plan_horizon(env.cfg.max_steps),
         num_envs=num_envs, traces=traces)
 
 
-def _run_chunk(seed: SeedRollout, seeds: Callable, run_ahead: int, traces: Counter,
-               carry: TrainCarry, cycle, uniform, expert_params):
+def _run_chunk(seed: SeedRollout, run_ahead: int, traces: Counter, carry: TrainCarry, cycle,
+               uniform, expert_params):
     """Up to chunk_length steps of every seed; a seed stops early when its cycle is
-    complete or nothing of it can step. seeds(fn, *in_axes after the first): fn mapped over
-    the seeds. -> carry, Report (S, ...)"""
+    complete or nothing of it can step. -> carry, Report (S, ...)"""
     traces["chunk"] += 1
     last_episode = cycle + run_ahead
     params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
+    seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
     loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
             carry.explore)
     loop = jax.lax.while_loop(

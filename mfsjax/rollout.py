@@ -48,25 +48,6 @@ def carry_jit(fn: Callable, constrain: Callable | None = None) -> Callable:
         return (constrain(out[0]),) + tuple(out[1:]) if isinstance(out, tuple) else constrain(out)
     return jax.jit(run, donate_argnums=0)
 
-def seed_map(fn: Callable, seeds: int | None, in_axes=0, axis_name: str | None = None):
-    """fn of one seed over a leading seed axis: vmapped (seeds None: any number), or with one
-    seed run unbatched, the axis taken off the arguments in_axes maps (a pytree prefix of 0s
-    and Nones per argument, as vmap's) and put back on every output. On a CPU the SAC updates
-    run up to 1.8x faster so than vmapped over an axis of one."""
-    if seeds != 1:
-        return jax.vmap(fn, in_axes=in_axes, axis_name=axis_name)
-
-    def take(axis, arg):
-        return arg if axis is None else jax.tree.map(lambda x: x[0], arg)
-
-    def run(*args):
-        axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
-        args = [jax.tree.map(take, axis, arg, is_leaf=lambda a: a is None)
-                for axis, arg in zip(axes, args)]
-        return jax.tree.map(lambda x: x[None], fn(*args))
-    return run
-
-
 class Trajectory(NamedTuple):
     """What a rollout of T steps in E environments saw (leading (T, E) axes): a cycle's
     transitions to store, or an evaluation's episodes."""
