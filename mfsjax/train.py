@@ -263,8 +263,8 @@ def _seeded(constrain: Callable, seeds: int, fn: Callable, carry_out: bool = Tru
 
 def _one_seed(fn: Callable, in_axes) -> Callable:
     """fn over a seed axis of size one, unbatched: the axis is taken off the arguments mapped
-    by in_axes (0 or None, or a tuple of them) and put back on every output. On a CPU the
-    SAC updates run up to 1.8x faster so than vmapped over one seed."""
+    by in_axes (0 or None, or a tuple of them) and put back on every output. On a CPU this
+    makes the SAC updates up to 1.8x faster than a vmap over one seed."""
     def run(*args):
         axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
         args = [arg if axis is None else jax.tree.map(lambda x: x[0], arg)
