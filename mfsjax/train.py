@@ -252,12 +252,13 @@ def _cycle_metrics_seed(episodes: float, trajectory: Trajectory) -> CycleMetrics
                         crashes=jnp.sum(trajectory.crashed) / episodes)
 
 
-def _seeded(constrain: Callable, seeds: int, fn: Callable, carry_out: bool = True,
+def _seeded(constrain: Callable, seed_axis: str | None, fn: Callable, carry_out: bool = True,
             in_axes=0) -> Callable:
-    """fn of one seed, mapped over the `seeds` seeds and jitted; with carry_out its first
-    argument and output are a TrainCarry, donated and constrained to the carry's sharding."""
-    batched = (_one_seed(fn, in_axes) if seeds == 1
-               else jax.vmap(fn, in_axes=in_axes, axis_name=SEED_AXIS))
+    """fn of one seed, vmapped over the seeds as seed_axis (None: one seed, unbatched) and
+    jitted; with carry_out its first argument and output are a TrainCarry, donated and
+    constrained to the carry's sharding."""
+    batched = (_one_seed(fn, in_axes) if seed_axis is None
+               else jax.vmap(fn, in_axes=in_axes, axis_name=seed_axis))
     return carry_jit(batched, constrain) if carry_out else jax.jit(batched)
 
 
@@ -295,7 +296,7 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
                                                                          jnp.uint32))
     sharding = carry_sharding(abstract, mesh)
     constrain = lambda carry: jax.lax.with_sharding_constraint(carry, sharding)
-    seeded = functools.partial(_seeded, constrain, train_cfg.seeds)
+    seeded = functools.partial(_seeded, constrain, seed_axis)
     episodes = num_envs * n * train_cfg.steps_per_cycle / sim_cfg.max_steps
     return Trainer(
         sac=sac, env=env,
