@@ -113,6 +113,17 @@ def state_key(pose, active, grid) -> tuple:
     return (active.tobytes(), cell.tobytes())
 
 
+def state_keys(owner, pose, active, grid) -> list[bytes]:
+    """`state_key` of G states (pose (G, n, 3), active (G, n)) of searches owner (G,) as one
+    bytes each, equal exactly where the search and the key are: the owner, the active flags,
+    and the active vehicles' cells (the parked ones' read 0)."""
+    cell = np.floor(pose / (grid[0], grid[0], grid[1])).astype(np.int64)
+    rows = np.concatenate([owner[:, None], active, np.where(active[..., None], cell, 0)
+                           .reshape(len(owner), -1)], axis=1).astype(np.int64)
+    data, width = rows.tobytes(), rows.shape[1] * 8
+    return [data[i:i + width] for i in range(0, len(data), width)]
+
+
 class _Setup:
     """What every round of `solve_frontier` reads and never changes: the search's sizes, the
     combined orders and pairs of up to `width` vehicles, the arcs, the distances that decide a
@@ -161,8 +172,8 @@ class _Setup:
 
 class _Searches:
     """The searches' shared state: the node and row tables, and per search its stack of nodes
-    (B, depth + 1) and top, status, LF steps, nodes expanded, deepest depth and (with
-    prune_visited) the set of state keys it has visited."""
+    (B, depth + 1) and top, status, LF steps, nodes expanded and deepest depth; with
+    prune_visited, one set of the states the searches have visited (`state_keys`)."""
 
     def __init__(self, puzzles, setup: _Setup):
         count, width, search = len(puzzles), setup.width, setup.search
@@ -190,9 +201,8 @@ class _Searches:
         self.deepest = np.zeros(count, dtype=np.int64)
         self.visited = None
         if search.prune_visited:
-            self.visited = [
-                {state_key(nodes.pose[b, :n], nodes.active[b, :n], search.visited_grid)}
-                for b, n in enumerate(setup.sizes.tolist())]
+            self.visited = set(state_keys(roots, nodes.pose[roots], nodes.active[roots],
+                                          search.visited_grid))
 
 
 def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
@@ -372,14 +382,12 @@ def _push(setup: _Setup, state: _Searches, run, ids, column):
     state.status[run[~active.any(1)]] = SOLVED
 
 
-def _unvisited(setup: _Setup, visited, run, pose, active) -> np.ndarray:
-    """(G,) bool: whether each new state of searches `run` is one its search has not visited
-    (each is marked visited)."""
-    fresh = np.ones(len(run), dtype=bool)
-    for g, (b, n) in enumerate(zip(run.tolist(), setup.sizes[run].tolist())):
-        key = state_key(pose[g, :n], active[g, :n], setup.search.visited_grid)
-        fresh[g] = key not in visited[b]
-        visited[b].add(key)
+def _unvisited(setup: _Setup, visited: set, run, pose, active) -> np.ndarray:
+    """(G,) bool: whether each new state of searches `run` (one each) is one its search has
+    not visited (each is marked visited)."""
+    keys = state_keys(run, pose, active, setup.search.visited_grid)
+    fresh = np.fromiter((key not in visited for key in keys), bool, len(keys))
+    visited.update(keys)
     return fresh
 
 
