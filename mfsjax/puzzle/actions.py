@@ -54,18 +54,29 @@ def prior_action(pose, target, cfg: SimConfig) -> tuple[int, int]:
     left. Outside the circles this drives the arc towards the target; inside, the opposite
     manoeuvre makes room.
     """
-    speed, steer = _prior(*target_in_frame(pose, target), cfg)
+    speed, steer = _priors()[_situation(*target_in_frame(pose, target), cfg)]
     return int(speed), int(steer)
 
 
-def _prior(x, y, cfg: SimConfig):
-    """prior_action of targets at (x ahead, y left) in the vehicles' frames: (speed, steer)."""
-    band = np.abs(y) < cfg.reach_radius / 2
-    rho = cfg.turning_radius
-    inside = x * x + (np.abs(y) - rho) ** 2 < rho * rho
-    speed = np.where(band, np.where(x >= 0, 1, -1), np.where(inside != (x < 0), -1, 1))
-    steer = np.where(band, 0, np.where(inside != (y < 0), -1, 1))
-    return speed, steer
+def _situation(x, y, cfg: SimConfig):
+    """Figure 5's case of targets at (x ahead, y left) in the vehicles' frames as one code,
+    8 band + 4 inside + 2 behind + right, the row of `_priors` and `_queue_table`."""
+    rho, across = cfg.turning_radius, np.abs(y)
+    return ((across < cfg.reach_radius / 2) * 8 + (x * x + (across - rho) ** 2 < rho * rho) * 4
+            + (x < 0) * 2 + (y < 0))
+
+
+@functools.cache
+def _priors() -> np.ndarray:
+    """(16, 2): prior_action's (speed, steer) of each `_situation` code."""
+    table = np.zeros((16, 2), dtype=np.int64)
+    for code in range(16):
+        band, inside, behind, right = (bool(code >> bit & 1) for bit in (3, 2, 1, 0))
+        if band:
+            table[code] = (-1 if behind else 1), 0
+        else:
+            table[code] = (-1 if inside != behind else 1), (-1 if inside != right else 1)
+    return table
 
 
 @functools.cache
@@ -77,13 +88,14 @@ def _queue(speed: int, steer: int, side: int, n_actions: int) -> tuple[int, ...]
 
 @functools.cache
 def _queue_table(n_actions: int) -> np.ndarray:
-    """(3, 3, 3, n_actions): _queue at [speed + 1, steer + 1, side + 1] (speed, side != 0)."""
-    table = np.zeros((3, 3, 3, n_actions), dtype=np.int64)
-    for speed in (-1, 1):
-        for steer in (-1, 0, 1):
-            for side in (-1, 1):
-                table[speed + 1, steer + 1, side + 1] = _queue(speed, steer, side, n_actions)
-    return table
+    """(16, n_actions): the preference queue of each `_situation` code."""
+    return np.array([_queue(speed, steer, -1 if code & 1 else 1, n_actions)
+                     for code, (speed, steer) in enumerate(_priors().tolist())], dtype=np.int64)
+
+
+def queues_in_frame(x, y, cfg: SimConfig, n_actions: int) -> np.ndarray:
+    """`preference_queues` of targets at (x ahead, y left) in the vehicles' frames."""
+    return _queue_table(n_actions)[_situation(x, y, cfg)]
 
 
 def preference_queues(pose, target, cfg: SimConfig, n_actions: int = 6) -> np.ndarray:
@@ -91,9 +103,7 @@ def preference_queues(pose, target, cfg: SimConfig, n_actions: int = 6) -> np.nd
     actions (rows of ACTIONS) in order of preference, the prior first, (..., n_actions)."""
     if n_actions not in ACTION_SETS:
         raise ValueError(f"n_actions={n_actions!r} is invalid: allowed one of {ACTION_SETS}")
-    x, y = target_in_frame(pose, target)
-    speed, steer = _prior(x, y, cfg)
-    return _queue_table(n_actions)[speed + 1, steer + 1, np.where(y >= 0, 2, 0)]
+    return queues_in_frame(*target_in_frame(pose, target), cfg, n_actions)
 
 
 def preference_queue(pose, target, cfg: SimConfig, n_actions: int = 6) -> tuple[int, ...]:

@@ -21,7 +21,7 @@ import functools
 
 import numpy as np
 
-from mfsjax.puzzle.actions import ACTIONS, INVERSE, _prior, _queue_table, combined_order
+from mfsjax.puzzle.actions import ACTIONS, INVERSE, combined_order, queues_in_frame
 from mfsjax.puzzle.lf import arc_table
 from mfsjax.sim import dynamics
 from mfsjax.sim.config import SimConfig
@@ -64,12 +64,6 @@ def _pairs(n_max: int):
         i, j = np.triu_indices(k, 1)
         first[k, :len(i)], second[k, :len(j)], count[k] = i, j, len(i)
     return first, second, count
-
-
-def _queues(x, y, cfg: SimConfig, n_actions: int) -> np.ndarray:
-    """`preference_queues` from the targets' (x ahead, y left) in the vehicles' frames."""
-    speed, steer = _prior(x, y, cfg)
-    return _queue_table(n_actions)[speed + 1, steer + 1, np.where(y >= 0, 2, 0)]
 
 
 def _segments(counts):
@@ -120,8 +114,7 @@ def state_keys(owner, pose, active, grid) -> list[bytes]:
     cell = np.floor(pose / (grid[0], grid[0], grid[1])).astype(np.int64)
     rows = np.concatenate([owner[:, None], active, np.where(active[..., None], cell, 0)
                            .reshape(len(owner), -1)], axis=1).astype(np.int64)
-    data, width = rows.tobytes(), rows.shape[1] * 8
-    return [data[i:i + width] for i in range(0, len(data), width)]
+    return rows.view(np.dtype((np.void, rows.shape[1] * 8))).ravel().tolist()
 
 
 class _Setup:
@@ -144,6 +137,8 @@ class _Setup:
         self.max_depth = budget + 1 if search.horizon is None else search.horizon // t_multi
         self.arcs = np.stack(arc_table(cfg, t_multi))  # (3, 6, S): forward, left, turn
         self.steps = self.arcs.shape[-1]
+        # (2, S, 6): sub-steps first, so the reductions over them run on whole rows
+        self.sweeps = np.ascontiguousarray(self.arcs[:2].transpose(0, 2, 1))
         self.threshold = (2 * cfg.vehicle_radius + search.margin) ** 2
         self.reach = (cfg.reach_radius - search.margin) ** 2
         self.limit = cfg.arena_half_size - cfg.vehicle_radius - search.margin
@@ -162,9 +157,16 @@ class _Setup:
             self.obstacles[owner_o, slot_o] = np.concatenate([p[2] for p in puzzles])
 
         self.columns = np.arange(length)
-        self.sub_steps = np.arange(self.steps)
+        self.inverse = np.asarray(INVERSE)
+        self.place_value = actions ** np.arange(width)  # a combined action's code: sum p_i A^i
+        self.action_columns = np.arange(actions)
+        self.sub_steps = np.arange(self.steps)[:, None, None]
         # (width + 1, width, L): the queue position of each slot's action in each child
         self.by_slot = np.ascontiguousarray(self.positions.transpose(0, 2, 1))
+        # (width + 1, P, L): a_i A + a_j of pair (i, j)'s queue positions in each child
+        counts_k = np.arange(width + 1)[:, None]
+        self.pair_code = (self.by_slot[counts_k, self.first] * actions
+                          + self.by_slot[counts_k, self.second])
         self.beyond = self.columns >= self.counts[:, None]  # (width + 1, L): past the last action
         self.pair_valid = np.arange(self.first.shape[1]) < self.pair_counts[:, None]
         self.slot_valid = np.arange(width) < np.arange(width + 1)[:, None]
@@ -275,7 +277,7 @@ def _expand(setup: _Setup, state: _Searches, ids):
     crash = np.logical_or.reduceat(wall[np.arange(len(wall))[:, None], chosen],
                                    row_start) | setup.beyond[k]
     if setup.width > 1 and k.max() > 1:
-        _add_pair_crashes(setup, crash, k, row_start, chosen, x, y, presence)
+        _add_pair_crashes(setup, crash, k, row_start, x, y, presence)
     nodes.k[ids], nodes.crash[ids], nodes.expanded[ids] = k, crash, True
     if setup.search.drop_undo:
         nodes.undo[ids] = _undo_columns(setup, nodes, ids, parent, vehicle, queue, k, slot,
@@ -284,61 +286,61 @@ def _expand(setup: _Setup, state: _Searches, ids):
     nodes.row[ids] = new[row_start]
     rows = state.rows
     rows.vehicle[new], rows.queue[new], rows.end[new], rows.arrived[new] = (
-        vehicle, queue, end.reshape(queue.shape + (3,)), arrived)
+        vehicle, queue, end, arrived)
 
 
 def _trajectories(setup: _Setup, start, aim):
     """The free trajectories of vehicles at `start` (V, 3) aiming at `aim` (V, 2), one per
     action of their preference queues: queue (V, A); sub-step positions x, y and presence
-    (V, A, S) (present up to the sub-step it arrives at); arrived (V, A); end (V * A, 3)."""
+    (S, V, A) (present up to the sub-step it arrives at); arrived (V, A); end (V, A, 3)."""
     c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
     dx, dy = aim[:, 0] - start[:, 0], aim[:, 1] - start[:, 1]
-    queue = _queues(dx * c + dy * s, dy * c - dx * s, setup.cfg, setup.actions)
-    ahead, side, turned = setup.arcs[:, queue]  # (V, A, S) each
-    c, s = c[:, None, None], s[:, None, None]
-    x = start[:, 0, None, None] + ahead * c - side * s
-    y = start[:, 1, None, None] + ahead * s + side * c
-    near_aim = (aim[:, 0, None, None] - x) ** 2 + (aim[:, 1, None, None] - y) ** 2 < setup.reach
-    arrived = near_aim.any(-1)
-    last = np.where(arrived, near_aim.argmax(-1), setup.steps - 1)  # (V, A) sub-step it stops
-    presence = setup.sub_steps <= last[..., None]
-    at = np.arange(last.size) * setup.steps + last.ravel()
-    end = np.stack([x.ravel()[at], y.ravel()[at], dynamics.wrap_angle(
-        start[:, 2, None] + turned.reshape(-1)[at].reshape(last.shape)).ravel()], -1)
+    queue = queues_in_frame(dx * c + dy * s, dy * c - dx * s, setup.cfg, setup.actions)
+    ahead, side = setup.sweeps[:, :, queue]  # (S, V, A) each
+    c, s = c[:, None], s[:, None]
+    x = start[:, 0, None] + ahead * c - side * s
+    y = start[:, 1, None] + ahead * s + side * c
+    near_aim = (aim[:, 0, None] - x) ** 2 + (aim[:, 1, None] - y) ** 2 < setup.reach
+    arrived = near_aim.any(0)
+    last = np.where(arrived, near_aim.argmax(0), setup.steps - 1)  # (V, A) sub-step it stops
+    presence = setup.sub_steps <= last
+    v = np.arange(len(start))[:, None]
+    end = np.empty(queue.shape + (3,))
+    end[..., 0], end[..., 1] = x[last, v, setup.action_columns], y[last, v, setup.action_columns]
+    end[..., 2] = dynamics.wrap_angle(start[:, 2, None] + setup.arcs[2][queue, last])
     return queue, x, y, presence, arrived, end
 
 
 def _solo_crashes(setup: _Setup, start, owner, x, y, presence):
     """(V, A): whether each trajectory leaves the walls or meets one of its puzzle's
     obstacles (only the obstacles it can reach from `start` are checked)."""
-    wall = np.zeros(x.shape[:2], dtype=bool)
+    wall = np.zeros(x.shape[1:], dtype=bool)
     if setup.cfg.walls:
         limit = setup.limit
-        wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=-1)
+        wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=0)
     if setup.obstacles.shape[1]:
         fixed = setup.obstacles[owner]  # (V, M, 2)
         gap = ((fixed - start[:, None, :2]) ** 2).sum(-1)
         close = np.flatnonzero((gap < setup.obstacle_reach).any(1))
         if close.size:
-            fixed = fixed[close][:, None, None]  # (C, 1, 1, M, 2)
-            near = ((x[close][..., None] - fixed[..., 0]) ** 2
-                    + (y[close][..., None] - fixed[..., 1]) ** 2 < setup.threshold).any(-1)
-            wall[close] |= np.any(presence[close] & near, axis=-1)
+            fixed = fixed[close][:, None]  # (C, 1, M, 2)
+            near = ((x[:, close, :, None] - fixed[..., 0]) ** 2
+                    + (y[:, close, :, None] - fixed[..., 1]) ** 2 < setup.threshold).any(-1)
+            wall[close] |= np.any(presence[:, close] & near, axis=0)
     return wall
 
 
-def _add_pair_crashes(setup: _Setup, crash, k, row_start, chosen, x, y, presence):
+def _add_pair_crashes(setup: _Setup, crash, k, row_start, x, y, presence):
     """Flag in crash (N, L) the children where a pair of the node's vehicles meets."""
-    first, pair_counts = setup.first, setup.pair_counts
     node_p, pair = np.nonzero(setup.pair_valid[k])  # node-major
-    ri = row_start[node_p] + first[k[node_p], pair]
-    rj = ri + (setup.second - first)[k[node_p], pair]
-    dx = x[ri][:, :, None] - x[rj][:, None, :]  # (P, A, A, S)
-    dy = y[ri][:, :, None] - y[rj][:, None, :]
-    both = presence[ri][:, :, None] & presence[rj][:, None, :]
-    meets = np.any((dx * dx + dy * dy < setup.threshold) & both, axis=-1)  # (P, A, A)
-    hits = meets[np.arange(len(ri))[:, None], chosen[ri], chosen[rj]]  # (P, L)
-    count_p = pair_counts[k]
+    k_p = k[node_p]
+    ri, rj = row_start[node_p] + setup.first[k_p, pair], row_start[node_p] + setup.second[k_p, pair]
+    dx = x[:, ri, :, None] - x[:, rj, None, :]  # (S, P, A, A)
+    dy = y[:, ri, :, None] - y[:, rj, None, :]
+    both = presence[:, ri, :, None] & presence[:, rj, None, :]
+    meets = np.any((dx * dx + dy * dy < setup.threshold) & both, axis=0)  # (P, A, A)
+    hits = meets.reshape(len(ri), -1)[np.arange(len(ri))[:, None], setup.pair_code[k_p, pair]]
+    count_p = setup.pair_counts[k]
     paired = np.flatnonzero(count_p)
     crash[paired] |= np.logical_or.reduceat(hits, (np.cumsum(count_p) - count_p)[paired])
 
@@ -346,11 +348,9 @@ def _add_pair_crashes(setup: _Setup, crash, k, row_start, chosen, x, y, presence
 def _undo_columns(setup: _Setup, nodes, ids, parent, vehicle, queue, k, slot, row_start):
     """(N,): the column of the child that exactly retraces each node's move (every vehicle
     takes its parent action's inverse), -1 where there is none (roots, or beyond `length`)."""
-    actions = setup.actions
-    inverse = np.asarray(INVERSE)[nodes.action[parent, vehicle]]
-    match = queue == inverse[:, None]
+    match = queue == setup.inverse[nodes.action[parent, vehicle], None]
     found = np.logical_and.reduceat(match.any(1), row_start)
-    code = np.add.reduceat(match.argmax(1) * actions ** slot, row_start)
+    code = np.add.reduceat(match.argmax(1) * setup.place_value[slot], row_start)
     code = np.where(found, code, 0)
     return np.where(found & (nodes.depth[ids] > 0), setup.rank[setup.rank_start[k] + code], -1)
 
@@ -386,9 +386,9 @@ def _unvisited(setup: _Setup, visited: set, run, pose, active) -> np.ndarray:
     """(G,) bool: whether each new state of searches `run` (one each) is one its search has
     not visited (each is marked visited)."""
     keys = state_keys(run, pose, active, setup.search.visited_grid)
-    fresh = np.fromiter((key not in visited for key in keys), bool, len(keys))
+    seen = np.fromiter(map(visited.__contains__, keys), bool, len(keys))
     visited.update(keys)
-    return fresh
+    return ~seen
 
 
 def _plans(sizes, status, stack, top, action, lf_steps, expanded, deepest, t_multi):
