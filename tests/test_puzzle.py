@@ -272,6 +272,7 @@ def mixed_puzzles(seed=30):
 
 
 @pytest.mark.parametrize("options", [{}, {"t_multi": 3, "t_max": 400, "prune_visited": True},
+                                     {"drop_undo": True, "prune_visited": True},
                                      {"n_actions": 3, "drop_undo": True, "horizon": 1},
                                      {"n_actions": 3, "drop_undo": True, "horizon": None,
                                       "t_max": 300}])

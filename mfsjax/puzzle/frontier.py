@@ -108,9 +108,9 @@ def state_key(pose, active, grid) -> tuple:
 
 
 def state_keys(owner, pose, active, grid) -> list[bytes]:
-    """`state_key` of G states (pose (G, n, 3), active (G, n)) of searches owner (G,) as one
-    bytes each, equal exactly where the search and the key are: the owner, the active flags,
-    and the active vehicles' cells (the parked ones' read 0)."""
+    """`state_key` of G states (pose (G, n, 3), active (G, n)) of the searches `owner` (G,),
+    each one bytes string that also holds its search: two are equal exactly when the search,
+    the active flags and the active vehicles' cells are (a parked vehicle's cell reads 0)."""
     cell = np.floor(pose / (grid[0], grid[0], grid[1])).astype(np.int64)
     rows = np.concatenate([owner[:, None], active, np.where(active[..., None], cell, 0)
                            .reshape(len(owner), -1)], axis=1).astype(np.int64)
