@@ -24,9 +24,9 @@ from mfsjax.sim.config import SimConfig
 from mfsjax.validation import checker
 
 _check = checker("SearchConfig")
-# below this many puzzles the generators are faster: a frontier round costs a fixed ~150 NumPy
+# below this many puzzles the generators are faster: a frontier round costs a fixed ~200 NumPy
 # calls (docs/performance.md, the batched search)
-FRONTIER_MIN = 10
+FRONTIER_MIN = 3
 
 
 @dataclass(frozen=True)
