@@ -6,12 +6,14 @@ the generator search it replaced and the one-by-one `solve`, in one run.
     python -m benchmarks.search_bench --puzzles /tmp/p.npz  # time saved puzzles
     python -m benchmarks.search_bench --quick               # 400 puzzles, 1 round
     python -m benchmarks.search_bench --envs 1024 --save /tmp/p1024.npz  # ~7,000 puzzles
+    python -m benchmarks.search_bench --puzzles /tmp/p1024.npz --options mfs --before mfsjax_old
 
 Puzzles are every crash of `--cycles` mfs cycles of the paper preset with E environments and
 a fresh actor (`experiments.crash_puzzles.capture`, the puzzles MFS searches while training;
 E = 256 for one cycle gives ~1,500, mostly of 2 vehicles). Each is searched at t_multi 2,
-t_max 100 under the default options (the paper's) and the authors' (n_actions 3, drop_undo),
-the other vehicles absent or frozen (fixed obstacles). Engines, interleaved within each
+t_max 100 under the default options (the paper's), the authors' (n_actions 3, drop_undo) and
+`MFSConfig`'s (`mfsjax.mfs.MFS_SEARCH`: drop_undo, prune_visited), the other vehicles absent or
+frozen (fixed obstacles). Engines, interleaved within each
 round so other load on the machine hurts them alike:
 
 - solve_many: the vectorised frontier (`mfsjax.puzzle.frontier`) over the whole set;
@@ -19,10 +21,12 @@ round so other load on the machine hurts them alike:
   that was solve_many before the frontier (record=True's path now);
 - solve alone: `solve` per puzzle on the first `--alone` puzzles;
 - with the capture's chunk batches (the solve calls of the rollout, ~165 puzzles each at
-  E = 1024): solve_many and the generators per chunk batch, as training calls them.
+  E = 1024): solve_many and the generators per chunk batch, as training calls them, and
+  with --before PKG the solve_many of PKG, an importable copy of an older mfsjax (every
+  `mfsjax` in it renamed PKG).
 
 Reported: the best round's wall and CPU ms per puzzle, puzzles per second, the speed-up of
-solve_many over the others, and whether all three gave the same plans (success, LF steps,
+solve_many over the others, and whether all engines gave the same plans (success, LF steps,
 nodes, depth, actions). Prints a table and writes JSON (default
 benchmarks/results/search_bench.json).
 """
@@ -30,6 +34,8 @@ benchmarks/results/search_bench.json).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
 import os
 import platform
 import subprocess
@@ -40,11 +46,14 @@ import numpy as np
 
 from benchmarks.sim_bench import write_report
 from experiments.tables import markdown_table
+from mfsjax.mfs import MFS_SEARCH
 from mfsjax.puzzle.search import SearchConfig, _parse, _solve_generators, solve, solve_many
 from mfsjax.sim import SimConfig
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "search_bench.json"
-OPTIONS = {"default": {}, "authors": {"n_actions": 3, "drop_undo": True}}
+OPTIONS = {"default": {}, "authors": {"n_actions": 3, "drop_undo": True},
+           "mfs": {f.name: getattr(MFS_SEARCH, f.name) for f in dataclasses.fields(MFS_SEARCH)
+                   if getattr(MFS_SEARCH, f.name) != f.default}}
 T_MULTI, T_MAX = 2, 100
 
 
@@ -81,8 +90,10 @@ def _key(plan) -> tuple:
     return plan.success, plan.lf_steps, plan.nodes, plan.depth, plan.actions.tobytes()
 
 
-def engines(tasks: list, options: dict, batches: list[int], alone: int) -> dict:
-    """name -> (puzzles timed, run() -> their plans in order)."""
+def engines(tasks: list, options: dict, batches: list[int], alone: int,
+            before: str | None = None) -> dict:
+    """name -> (puzzles timed, run() -> their plans in order); before: an older copy of
+    mfsjax (importable under that name) whose solve_many is timed per chunk too."""
     lf = SimConfig().lf()
     search = SearchConfig(t_multi=T_MULTI, t_max=T_MAX, **options)
     cuts = np.cumsum([0] + list(batches))
@@ -97,6 +108,10 @@ def engines(tasks: list, options: dict, batches: list[int], alone: int) -> dict:
             plan for part in chunks for plan in frontier(part)])
         runs["generators per chunk"] = (len(tasks), lambda: [
             plan for part in chunks for plan in generators(part)])
+        if before:
+            older = importlib.import_module(f"{before}.puzzle.search").solve_many
+            runs["before per chunk"] = (len(tasks), lambda: [
+                plan for part in chunks for plan in older(part, lf, T_MULTI, T_MAX, **options)])
     runs["solve alone"] = (min(alone, len(tasks)), lambda: [
         solve(pose, target, lf.replace(n_vehicles=len(pose)), T_MULTI, T_MAX, obstacles=fixed,
               **options) for pose, target, fixed in tasks[:alone]])
@@ -104,9 +119,9 @@ def engines(tasks: list, options: dict, batches: list[int], alone: int) -> dict:
 
 
 def measure(puzzles: list, options: dict, frozen: bool, rounds: int, alone: int,
-            batches: list[int]) -> dict:
+            batches: list[int], before: str | None = None) -> dict:
     tasks = [(pose, target, others if frozen else None) for pose, target, others in puzzles]
-    runs = engines(tasks, options, batches, alone)
+    runs = engines(tasks, options, batches, alone, before)
     wall = {name: [] for name in runs}
     cpu = {name: [] for name in runs}
     plans = {}
@@ -176,6 +191,10 @@ def main(argv=None) -> dict:
                         help="puzzles timed one by one through solve")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="400 puzzles, 100 alone, 1 round")
+    parser.add_argument("--options", nargs="+", choices=list(OPTIONS), default=list(OPTIONS),
+                        help="the search options timed")
+    parser.add_argument("--before", default=None,
+                        help="an older copy of mfsjax to import (its solve_many per chunk)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
     commit = _commit()  # the code timed (others may commit while it runs)
@@ -199,8 +218,8 @@ def main(argv=None) -> dict:
     sizes = np.bincount([len(p[0]) for p in puzzles]).tolist()
     print(f"{len(puzzles)} puzzles (vehicles: {sizes}) in {len(batches) or 'no'} chunk batches "
           f"(mean {np.mean(batches or [0]):.0f}), load {os.getloadavg()}")
-    rows = [measure(puzzles, options, frozen, args.rounds, args.alone, batches)
-            for options in OPTIONS.values() for frozen in (False, True)]
+    rows = [measure(puzzles, OPTIONS[name], frozen, args.rounds, args.alone, batches,
+                    args.before) for name in args.options for frozen in (False, True)]
     print(table(rows))
     result = {"meta": {"commit": commit, "cpu_count": os.cpu_count(),
                        "machine": platform.machine(), "processor": platform.processor(),
