@@ -1,5 +1,9 @@
 """The SAC agent's state and its update: one gradient step, and K of them fused by lax.scan.
 
+An update's random draws (batch rows, the noise of its two sampled actions) depend only on its
+key and the buffer's size, so update_k draws all K updates' before the scan: the same numbers
+as K calls of update, without K rounds of small random-number kernels inside the loop.
+
 An update whose losses or gradients are not finite is not applied (the state is kept) and is
 flagged in the metrics, so the host can report the update step where it happened.
 """
@@ -17,7 +21,7 @@ from flax import struct
 from mfsjax.sac.config import SACConfig
 from mfsjax.sac.losses import make_losses
 from mfsjax.sac.networks import Networks, make_networks, sample_action
-from mfsjax.sac.replay_buffer import ReplayBuffer, buffer_sample
+from mfsjax.sac.replay_buffer import ReplayBuffer, buffer_gather, buffer_index
 
 Array = Any
 
@@ -86,16 +90,22 @@ def make_sac(cfg: SACConfig, obs_dim: int, action_dim: int = 2) -> SAC:
             actor_opt=actor_opt.init(actor_params), critic_opt=critic_opt.init(critic_params),
             temperature_opt=temperature_opt.init(log_alpha), updates=jnp.int32(0))
 
-    def update(state: AgentState, buffer: ReplayBuffer, key):
-        """One step on a fresh batch; all three losses read the state before the step."""
+    def draw(buffer: ReplayBuffer, key):
+        """An update's random inputs: batch rows (B,), critic and actor noise (B, action_dim)."""
         k_batch, k_critic, k_actor = jax.random.split(key, 3)
-        batch = buffer_sample(buffer, k_batch, cfg.batch_size)
+        noise = lambda k: jax.random.normal(k, (cfg.batch_size, action_dim), jnp.float32)
+        return buffer_index(buffer, k_batch, cfg.batch_size), noise(k_critic), noise(k_actor)
+
+    def step(state: AgentState, buffer: ReplayBuffer, draws):
+        """One step on the batch of draws; all three losses read the state before the step."""
+        index, critic_noise, actor_noise = draws
+        batch = buffer_gather(buffer, index)
         alpha = jnp.exp(state.log_alpha)
         (critic_loss, q), critic_grad = jax.value_and_grad(losses.critic, has_aux=True)(
             state.critic_params, state.target_critic_params, state.actor_params, alpha, batch,
-            k_critic)
+            critic_noise)
         (actor_loss, log_prob), actor_grad = jax.value_and_grad(losses.actor, has_aux=True)(
-            state.actor_params, state.critic_params, alpha, batch.obs, k_actor)
+            state.actor_params, state.critic_params, alpha, batch.obs, actor_noise)
         temperature_loss, temperature_grad = jax.value_and_grad(losses.temperature)(
             state.log_alpha, log_prob)
 
@@ -121,10 +131,15 @@ def make_sac(cfg: SACConfig, obs_dim: int, action_dim: int = 2) -> SAC:
             update=state.updates)
         return new_state, metrics
 
+    def update(state: AgentState, buffer: ReplayBuffer, key):
+        """One step on a fresh batch; all three losses read the state before the step."""
+        return step(state, buffer, draw(buffer, key))
+
     def update_k(state: AgentState, buffer: ReplayBuffer, key, k: int):
-        """k updates in one compiled loop; metrics gain a leading (k,) axis."""
-        return jax.lax.scan(lambda s, step_key: update(s, buffer, step_key), state,
-                            jax.random.split(key, k))
+        """k updates in one compiled loop; metrics gain a leading (k,) axis. The same numbers
+        as update with each of jax.random.split(key, k) in turn."""
+        draws = jax.vmap(draw, in_axes=(None, 0))(buffer, jax.random.split(key, k))
+        return jax.lax.scan(lambda s, d: step(s, buffer, d), state, draws)
 
     def act(actor_params, obs, key):
         mean, log_std = networks.actor_apply(actor_params, obs)

@@ -2,7 +2,8 @@
 
 The critic target bootstraps unless the transition is a true terminal: a time-limit truncation
 keeps its next observation and is bootstrapped through (the buffer stores the observation
-before any reset).
+before any reset). The actions are reparameterised by standard normal noise drawn by the
+caller (the update draws it for all its steps at once).
 """
 
 from __future__ import annotations
@@ -14,20 +15,21 @@ import jax
 import jax.numpy as jnp
 
 from mfsjax.sac.config import SACConfig
-from mfsjax.sac.networks import Networks, sample_action
+from mfsjax.sac.networks import Networks, squash
 from mfsjax.sac.replay_buffer import Transition
 
 
 class Losses(NamedTuple):
-    critic: Callable  # critic_params, target_params, actor_params, alpha, batch, key -> loss, aux
-    actor: Callable  # actor_params, critic_params, alpha, obs, key -> loss, log_prob (B,)
+    # noise: (B, action_dim) standard normal, the reparameterisation of the sampled actions
+    critic: Callable  # critic_params, target_params, actor_params, alpha, batch, noise -> loss, aux
+    actor: Callable  # actor_params, critic_params, alpha, obs, noise -> loss, log_prob (B,)
     temperature: Callable  # log_alpha, log_prob (B,) -> loss
 
 
 def make_losses(networks: Networks, cfg: SACConfig) -> Losses:
-    def critic_loss(critic_params, target_params, actor_params, alpha, batch: Transition, key):
+    def critic_loss(critic_params, target_params, actor_params, alpha, batch: Transition, noise):
         next_mean, next_log_std = networks.actor_apply(actor_params, batch.next_obs)
-        next_action, next_log_prob = sample_action(key, next_mean, next_log_std)
+        next_action, next_log_prob = squash(noise, next_mean, next_log_std)
         next_q = jnp.min(networks.critic_apply(target_params, batch.next_obs, next_action), axis=0)
         bootstrap = 1.0 - batch.terminated.astype(next_q.dtype)
         target = jax.lax.stop_gradient(
@@ -35,9 +37,9 @@ def make_losses(networks: Networks, cfg: SACConfig) -> Losses:
         q = networks.critic_apply(critic_params, batch.obs, batch.action)  # (2, B)
         return jnp.mean(jnp.sum((q - target) ** 2, axis=0)) * 0.5, jnp.mean(q)
 
-    def actor_loss(actor_params, critic_params, alpha, obs, key):
+    def actor_loss(actor_params, critic_params, alpha, obs, noise):
         mean, log_std = networks.actor_apply(actor_params, obs)
-        action, log_prob = sample_action(key, mean, log_std)
+        action, log_prob = squash(noise, mean, log_std)
         q = jnp.min(networks.critic_apply(critic_params, obs, action), axis=0)
         return jnp.mean(alpha * log_prob - q), log_prob
 

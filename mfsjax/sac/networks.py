@@ -76,7 +76,12 @@ class Critic(nn.Module):
 
 
 class TwinCritic(nn.Module):
-    """Two independent critics: -> Q (N_CRITICS, ...)."""
+    """Two independent critics: -> Q (N_CRITICS, ...).
+
+    The inputs are broadcast to a leading twin axis rather than shared, so every layer is a
+    batched matmul with the twin axis first (shared inputs make XLA transpose a fused wide
+    first layer, forward and backward, which costs more on a CPU).
+    """
 
     hidden: tuple[int, ...]
     layer_norm: bool
@@ -84,8 +89,9 @@ class TwinCritic(nn.Module):
     @nn.compact
     def __call__(self, obs, action):
         twins = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
-                        in_axes=None, out_axes=0, axis_size=N_CRITICS)
-        return twins(self.hidden, self.layer_norm)(obs, action)
+                        in_axes=0, out_axes=0, axis_size=N_CRITICS)
+        twin = lambda x: jnp.broadcast_to(x, (N_CRITICS,) + x.shape)
+        return twins(self.hidden, self.layer_norm)(twin(obs), twin(action))
 
 
 class Networks(NamedTuple):
@@ -121,7 +127,13 @@ def squashed_log_prob(pre_tanh, mean, log_std):
     return jnp.sum(gaussian - log_det, axis=-1)
 
 
+def squash(noise, mean, log_std):
+    """tanh(mean + exp(log_std) * noise) (..., action_dim) and its log-density (...,), for
+    standard normal noise of mean's shape."""
+    pre_tanh = mean + jnp.exp(log_std) * noise
+    return jnp.tanh(pre_tanh), squashed_log_prob(pre_tanh, mean, log_std)
+
+
 def sample_action(key, mean, log_std):
     """A reparameterised tanh-Gaussian sample (..., action_dim) and its log-density (...,)."""
-    pre_tanh = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
-    return jnp.tanh(pre_tanh), squashed_log_prob(pre_tanh, mean, log_std)
+    return squash(jax.random.normal(key, mean.shape, mean.dtype), mean, log_std)

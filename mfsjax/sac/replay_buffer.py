@@ -87,7 +87,16 @@ def buffer_add(buffer: ReplayBuffer, batch: Transition, valid=None) -> ReplayBuf
                         size=jnp.minimum(buffer.size + count, buffer.capacity))
 
 
+def buffer_index(buffer: ReplayBuffer, key, batch_size: int) -> Array:
+    """(batch_size,) int32 rows drawn uniformly with replacement from the filled part."""
+    return jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
+
+
+def buffer_gather(buffer: ReplayBuffer, index) -> Transition:
+    """The rows at index (any shape of int indices; each field gains index's axes)."""
+    return jax.tree.map(lambda column: column[index], buffer.data)
+
+
 def buffer_sample(buffer: ReplayBuffer, key, batch_size: int) -> Transition:
     """batch_size rows drawn uniformly with replacement from the filled part (size >= 1)."""
-    index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
-    return jax.tree.map(lambda column: column[index], buffer.data)
+    return buffer_gather(buffer, buffer_index(buffer, key, batch_size))
