@@ -10,10 +10,14 @@ is the paper's (and `mfsjax.train.train`'s) cycle: 100 environment steps of each
 environments (100 * E * 6 transitions stored), then 20 SAC updates of batch 256.
 
 - mfsjax: `make_trainer(TrainConfig(method="sac", num_envs=E))` on `SimConfig()` (the paper
-  preset: 128 rays, 10 sub-steps); a cycle is the body of `train`'s loop: `rollout_chunk`
-  (the actor's own actions), the non-finite-action check, `cycle_metrics`, `store_chunk`,
-  `update_k`, the non-finite-update check, blocked until ready. The evaluation every 10
-  cycles is left out (sbx has none here).
+  preset: 128 rays, 10 sub-steps), timed as `train` runs method sac: an epoch of --cycles
+  cycles is one compiled call (`Explorer.run_epoch`: rollouts of the actor's own actions,
+  storing, the updates, the metrics), its non-finite checks read once, blocked until ready.
+  The evaluation that ends each of train's epochs is left out (sbx has none here).
+- mfsjax loop: the same cycles as a host loop of the trainer's pieces, `rollout_chunk`, the
+  non-finite-action check, `cycle_metrics`, `store_chunk`, `update_k`, the non-finite-update
+  check, each cycle blocked until ready: slower than the epoch by a host wait per cycle, and
+  timed in two parts (below).
 - VMAS + sbx: VMAS's "navigation" scenario (n_agents 6, n_lidar_rays 128, lidar_range 3,
   agent_radius 0.2, spawning in the same 4 m square, max_steps 100 so episodes end at the
   time limit as ours do; torch on CPU, --vmas-threads threads) wrapped as an SB3 `VecEnv` with
@@ -30,9 +34,10 @@ kinematic bicycles with 10 crash/reach sub-steps and exact arcs), its observatio
 entries (ours 130), and sbx puts LayerNorm in the critics only (ours also in the actor).
 
 Compilation (and VMAS's first allocations) happen in --warmup cycles per contender before the
-rounds. The rounds interleave the contenders (mfsjax E=1, VMAS+sbx E=1, mfsjax E=64, ...) so
-that other load on the machine hurts both alike; cycles/s is the number of measured cycles
-over their summed seconds, ratio = mfsjax / VMAS+sbx. Each cycle is also timed in two parts:
+rounds (one epoch for the epoch). The rounds interleave the contenders (mfsjax E=1, mfsjax
+loop E=1, VMAS+sbx E=1, mfsjax E=64, ...) so that other load on the machine hurts them alike;
+cycles/s is the number of measured cycles over their summed seconds, ratio = mfsjax /
+VMAS+sbx (loop_ratio: mfsjax loop / VMAS+sbx). The loops' cycles are also timed in two parts:
 the rollout (for VMAS + sbx with its storing, which SB3 does per step) and the rest (for
 mfsjax storing, the cycle's metrics and the updates). The load average is recorded before
 and after every round. Prints a markdown table and writes JSON (default
@@ -57,10 +62,13 @@ import numpy as np
 from benchmarks.sim_bench import markdown_table, write_report
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
+from mfsjax.tally import Tally
 from mfsjax.train import (
+    EXPLORERS,
     TrainConfig,
     make_trainer,
     raise_if_nonfinite_actions,
+    raise_if_nonfinite_epoch,
     raise_if_nonfinite_updates,
     seed_keys,
 )
@@ -70,6 +78,25 @@ TARGET_RATIO = 10.0  # at E = 1
 DEFAULT_OUT = Path(__file__).parent / "results" / "train_bench.json"
 VERSIONS = ("jax", "jaxlib", "flax", "optax", "numpy", "torch", "vmas", "sbx-rl",
             "stable_baselines3", "gymnasium")
+
+
+def ours_epoch(num_envs: int, sim_cfg: SimConfig, sac_cfg: SACConfig,
+               train_cfg: TrainConfig, cycles: int) -> Callable[[dict], None]:
+    """mfsjax's trainer at E environments as `train` runs method sac; the returned
+    epoch(split) runs one device epoch of `cycles` cycles (acting and updating from the
+    first: no warm-up) and blocks. split is left alone: an epoch is one call."""
+    train_cfg = train_cfg.replace(method="sac", num_envs=num_envs, eval_every=cycles)
+    sac_cfg = sac_cfg.replace(warmup_steps=0)
+    trainer = make_trainer(train_cfg, sim_cfg, sac_cfg)
+    explorer = EXPLORERS["sac"](trainer, train_cfg, sim_cfg, None, sac_cfg)
+    state = {"carry": trainer.init(seed_keys(train_cfg)), "tally": Tally.zeros(1), "cycle": 0}
+
+    def epoch(split: dict) -> None:
+        carry, state["tally"], outputs = explorer.run_epoch(state["carry"], state["tally"])
+        raise_if_nonfinite_epoch(jax.device_get(outputs), state["cycle"])
+        state["carry"], state["cycle"] = jax.block_until_ready(carry), state["cycle"] + cycles
+    epoch.cycles = cycles
+    return epoch
 
 
 def ours_cycle(num_envs: int, sim_cfg: SimConfig, sac_cfg: SACConfig,
@@ -266,17 +293,20 @@ def measure(env_counts, rounds: int, cycles: int, warmup: int, threads: int = 1,
     sim_cfg = sim_cfg or SimConfig()
     train_cfg = train_cfg or TrainConfig()
     sac_cfg = SACConfig()
-    contenders = {}  # (E, name) -> cycle
+    contenders = {}  # (E, name) -> run(split), running run.cycles cycles (1 if unset)
     for num_envs in env_counts:
-        contenders[num_envs, "mfsjax"] = ours_cycle(num_envs, sim_cfg, sac_cfg, train_cfg)
+        contenders[num_envs, "mfsjax"] = ours_epoch(num_envs, sim_cfg, sac_cfg, train_cfg,
+                                                    cycles)
+        contenders[num_envs, "mfsjax_loop"] = ours_cycle(num_envs, sim_cfg, sac_cfg, train_cfg)
         if vmas:
             contenders[num_envs, "vmas_sbx"] = vmas_sbx_cycle(num_envs, sim_cfg, sac_cfg,
                                                               train_cfg, threads)
     compile_s = {}
-    for key, cycle in contenders.items():
+    calls = lambda run, count: max(1, count // getattr(run, "cycles", 1))
+    for key, run in contenders.items():
         started = time.perf_counter()
-        for _ in range(warmup):
-            cycle({})
+        for _ in range(calls(run, warmup)):
+            run({})
         compile_s[key] = time.perf_counter() - started
         if not quiet:
             print(f"  warm-up E={key[0]} {key[1]}: {compile_s[key]:.1f} s", flush=True)
@@ -285,11 +315,12 @@ def measure(env_counts, rounds: int, cycles: int, warmup: int, threads: int = 1,
     round_records = []
     for r in range(rounds):
         load_before = os.getloadavg()
-        for key, cycle in contenders.items():
-            for _ in range(cycles):
+        for key, run in contenders.items():
+            per_call = getattr(run, "cycles", 1)
+            for _ in range(calls(run, cycles)):
                 started = time.perf_counter()
-                cycle(splits[key])
-                seconds[key].append(time.perf_counter() - started)
+                run(splits[key])
+                seconds[key] += [(time.perf_counter() - started) / per_call] * per_call
         round_records.append({"round": r, "load_before": load_before,
                               "load_after": os.getloadavg()})
         if not quiet:
@@ -299,7 +330,7 @@ def measure(env_counts, rounds: int, cycles: int, warmup: int, threads: int = 1,
     cases = []
     for num_envs in env_counts:
         case = {"num_envs": num_envs, "rows": num_envs * sim_cfg.n_vehicles}
-        for name in ("mfsjax", "vmas_sbx"):
+        for name in ("mfsjax", "mfsjax_loop", "vmas_sbx"):
             times = seconds.get((num_envs, name))
             if times is None:
                 case.update({f"{name}_cycles_per_s": None})
@@ -311,13 +342,13 @@ def measure(env_counts, rounds: int, cycles: int, warmup: int, threads: int = 1,
                 f"{name}_round_cycles_per_s": [
                     cycles / float(np.sum(times[i * cycles:(i + 1) * cycles]))
                     for i in range(rounds)],
-                f"{name}_rollout_s_per_cycle": splits[num_envs, name]["rollout"] / len(times),
-                f"{name}_store_update_s_per_cycle":
-                    splits[num_envs, name]["store_update"] / len(times),
+                **{f"{name}_{part}_s_per_cycle": splits[num_envs, name][part] / len(times)
+                   if splits[num_envs, name] else None for part in ("rollout", "store_update")},
                 f"{name}_warmup_s": compile_s[num_envs, name],
                 f"{name}_cycles_s": times})
         theirs = case["vmas_sbx_cycles_per_s"]
         case["ratio"] = case["mfsjax_cycles_per_s"] / theirs if theirs else None
+        case["loop_ratio"] = case["mfsjax_loop_cycles_per_s"] / theirs if theirs else None
         case["round_ratios"] = [a / b for a, b in zip(
             case["mfsjax_round_cycles_per_s"], case.get("vmas_sbx_round_cycles_per_s", []))]
         cases.append(case)
@@ -326,17 +357,19 @@ def measure(env_counts, rounds: int, cycles: int, warmup: int, threads: int = 1,
 
 def table(cases: list[dict], load: float) -> str:
     """One line per E; rollout / update: seconds per cycle in the rollout (with storing, for
-    VMAS + sbx) and in the rest (storing, metrics and the 20 updates, for mfsjax)."""
+    VMAS + sbx) and in the rest (storing, metrics and the 20 updates, for mfsjax's loop)."""
     fmt = lambda v, spec: "-" if v is None else format(v, spec)
     split = lambda c, name: "-" if c.get(f"{name}_rollout_s_per_cycle") is None else (
         f"{c[f'{name}_rollout_s_per_cycle']:.3f} / {c[f'{name}_store_update_s_per_cycle']:.3f}")
     lines = [[str(c["num_envs"]), str(c["rows"]), fmt(c["mfsjax_cycles_per_s"], ".2f"),
-              fmt(c["vmas_sbx_cycles_per_s"], ".3f"), fmt(c["ratio"], ".1f"),
+              fmt(c["mfsjax_loop_cycles_per_s"], ".2f"), fmt(c["vmas_sbx_cycles_per_s"], ".3f"),
+              fmt(c["ratio"], ".1f"), fmt(c["loop_ratio"], ".1f"),
               " - ".join(format(r, ".1f") for r in c["round_ratios"]) or "-",
-              split(c, "mfsjax"), split(c, "vmas_sbx"), f"{load:.1f}"] for c in cases]
-    return markdown_table(["E", "rows", "mfsjax cycles/s", "VMAS+sbx cycles/s", "ratio",
-                           "per-round ratios", "mfsjax rollout / update s",
-                           "VMAS+sbx rollout / update s", "load avg"], lines)
+              split(c, "mfsjax_loop"), split(c, "vmas_sbx"), f"{load:.1f}"] for c in cases]
+    return markdown_table(["E", "rows", "mfsjax cycles/s", "mfsjax loop cycles/s",
+                           "VMAS+sbx cycles/s", "ratio", "loop ratio", "per-round ratios",
+                           "mfsjax loop rollout / update s", "VMAS+sbx rollout / update s",
+                           "load avg"], lines)
 
 
 def main(argv=None) -> dict:

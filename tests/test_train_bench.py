@@ -1,5 +1,5 @@
 """benchmarks/train_bench.py: the VMAS VecEnv's row layout (skipped without torch/vmas/sbx) and
-a tiny interleaved run of both contenders (slow)."""
+a tiny interleaved run of the contenders (slow)."""
 
 import numpy as np
 import pytest
@@ -43,5 +43,8 @@ def test_tiny_interleaved_run():
         train_cfg=TrainConfig(steps_per_cycle=4, updates_per_cycle=2), vmas=vmas, quiet=True)
     assert [c["num_envs"] for c in cases] == [1, 2] and len(rounds) == 2
     for case in cases:
-        assert case["mfsjax_cycles_per_s"] > 0 and len(case["mfsjax_cycles_s"]) == 2
-        assert (case["ratio"] is not None) == vmas
+        for name in ("mfsjax", "mfsjax_loop"):  # the device epoch and the host loop
+            assert case[f"{name}_cycles_per_s"] > 0 and len(case[f"{name}_cycles_s"]) == 2
+        assert case["mfsjax_rollout_s_per_cycle"] is None  # an epoch is one call
+        assert case["mfsjax_loop_rollout_s_per_cycle"] > 0
+        assert (case["ratio"] is not None) == vmas == (case["loop_ratio"] is not None)
