@@ -107,11 +107,12 @@ def state_key(pose, active, grid) -> tuple:
     return (active.tobytes(), cell.tobytes())
 
 
-def state_keys(owner, pose, active, grid) -> list[bytes]:
+def state_keys(owner, pose, active, cell_size) -> list[bytes]:
     """`state_key` of G states (pose (G, n, 3), active (G, n)) of the searches `owner` (G,),
     each one bytes string that also holds its search: two are equal exactly when the search,
-    the active flags and the active vehicles' cells are (a parked vehicle's cell reads 0)."""
-    cell = np.floor(pose / (grid[0], grid[0], grid[1])).astype(np.int64)
+    the active flags and the active vehicles' cells are (a parked vehicle's cell reads 0).
+    cell_size: (3,) the grid's (metres, metres, radians)."""
+    cell = np.floor(pose / cell_size).astype(np.int64)
     rows = np.concatenate([owner[:, None], active, np.where(active[..., None], cell, 0)
                            .reshape(len(owner), -1)], axis=1).astype(np.int64)
     return rows.view(np.dtype((np.void, rows.shape[1] * 8))).ravel().tolist()
@@ -141,12 +142,15 @@ class _Setup:
         self.sweeps = np.ascontiguousarray(self.arcs[:2].transpose(0, 2, 1))
         self.threshold = (2 * cfg.vehicle_radius + search.margin) ** 2
         self.reach = (cfg.reach_radius - search.margin) ** 2
+        grid = search.visited_grid
+        self.cell_size = np.array([grid[0], grid[0], grid[1]])  # prune_visited's cells
         self.limit = cfg.arena_half_size - cfg.vehicle_radius - search.margin
         # no trajectory leaves the disc of this radius around its start (rotation keeps
         # lengths; the slack covers rounding): obstacles and pairs farther apart are never
         # checked
         travel = float(np.hypot(self.arcs[0], self.arcs[1]).max()) + 1e-6
         self.obstacle_reach = (travel + np.sqrt(self.threshold)) ** 2
+        self.pair_reach = (2 * travel + np.sqrt(self.threshold)) ** 2
 
         self.owner_v, self.slot_v, _ = _segments(self.sizes)
         self.target = np.zeros((len(puzzles), width, 2))
@@ -204,7 +208,7 @@ class _Searches:
         self.visited = None
         if search.prune_visited:
             self.visited = set(state_keys(roots, nodes.pose[roots], nodes.active[roots],
-                                          search.visited_grid))
+                                          setup.cell_size))
 
 
 def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
@@ -277,7 +281,7 @@ def _expand(setup: _Setup, state: _Searches, ids):
     crash = np.logical_or.reduceat(wall[np.arange(len(wall))[:, None], chosen],
                                    row_start) | setup.beyond[k]
     if setup.width > 1 and k.max() > 1:
-        _add_pair_crashes(setup, crash, k, row_start, x, y, presence)
+        _add_pair_crashes(setup, crash, k, row_start, start, x, y, presence)
     nodes.k[ids], nodes.crash[ids], nodes.expanded[ids] = k, crash, True
     if setup.search.drop_undo:
         nodes.undo[ids] = _undo_columns(setup, nodes, ids, parent, vehicle, queue, k, slot,
@@ -330,19 +334,26 @@ def _solo_crashes(setup: _Setup, start, owner, x, y, presence):
     return wall
 
 
-def _add_pair_crashes(setup: _Setup, crash, k, row_start, x, y, presence):
-    """Flag in crash (N, L) the children where a pair of the node's vehicles meets."""
+def _add_pair_crashes(setup: _Setup, crash, k, row_start, start, x, y, presence):
+    """Flag in crash (N, L) the children where a pair of the node's vehicles meets (only the
+    pairs that start within reach of each other are checked)."""
     node_p, pair = np.nonzero(setup.pair_valid[k])  # node-major
     k_p = k[node_p]
     ri, rj = row_start[node_p] + setup.first[k_p, pair], row_start[node_p] + setup.second[k_p, pair]
+    gap = start[ri, :2] - start[rj, :2]
+    near = np.flatnonzero((gap * gap).sum(1) < setup.pair_reach)
+    if not near.size:
+        return
+    node_p, pair, k_p, ri, rj = node_p[near], pair[near], k_p[near], ri[near], rj[near]
     dx = x[:, ri, :, None] - x[:, rj, None, :]  # (S, P, A, A)
     dy = y[:, ri, :, None] - y[:, rj, None, :]
     both = presence[:, ri, :, None] & presence[:, rj, None, :]
     meets = np.any((dx * dx + dy * dy < setup.threshold) & both, axis=0)  # (P, A, A)
     hits = meets.reshape(len(ri), -1)[np.arange(len(ri))[:, None], setup.pair_code[k_p, pair]]
-    count_p = setup.pair_counts[k]
-    paired = np.flatnonzero(count_p)
-    crash[paired] |= np.logical_or.reduceat(hits, (np.cumsum(count_p) - count_p)[paired])
+    new_node = np.ones(len(node_p), dtype=bool)  # each node's first checked pair
+    np.not_equal(node_p[1:], node_p[:-1], out=new_node[1:])
+    first = np.flatnonzero(new_node)
+    crash[node_p[first]] |= np.logical_or.reduceat(hits, first)
 
 
 def _undo_columns(setup: _Setup, nodes, ids, parent, vehicle, queue, k, slot, row_start):
@@ -385,7 +396,7 @@ def _push(setup: _Setup, state: _Searches, run, ids, column):
 def _unvisited(setup: _Setup, visited: set, run, pose, active) -> np.ndarray:
     """(G,) bool: whether each new state of searches `run` (one each) is one its search has
     not visited (each is marked visited)."""
-    keys = state_keys(run, pose, active, setup.search.visited_grid)
+    keys = state_keys(run, pose, active, setup.cell_size)
     seen = np.fromiter(map(visited.__contains__, keys), bool, len(keys))
     visited.update(keys)
     return ~seen
