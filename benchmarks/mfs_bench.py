@@ -19,6 +19,8 @@ benchmarks/results/mfs_bench.json, its `cases` one {num_envs, actor, sac_s, mfs_
 each). The mean is the measure at E > 1: an environment that runs ahead does part of the next
 cycle's work, so single cycles take 1 or 2 episodes' steps. Every crash is searched
 (search_decay 0, the gate's value at the start of training): the most search work per cycle.
+The host transfers are compiled for every batch size before the first cycle
+(`mfs.compile_transfers`), so no measured cycle stops to compile one (a run pays that once).
 """
 
 from __future__ import annotations
@@ -74,12 +76,13 @@ actor (`mfsjax.train.train`'s actor.msgpack) both start from instead of a fresh 
 
         def init(trainer=trainer):
             carry = trainer.init(seed_keys(TrainConfig()))
-            if actor is None:
-                return carry
-            one = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
-            params = jax.tree.map(lambda x: x[None], load_expert(str(actor), one))
-            # placed like the trainer's carry, or the first cycle compiles again for it
-            return trainer.shard(carry.replace(agent=carry.agent.replace(actor_params=params)))
+            if actor is not None:
+                one = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
+                params = jax.tree.map(lambda x: x[None], load_expert(str(actor), one))
+                # placed like the trainer's carry, or the first cycle compiles again for it
+                carry = trainer.shard(carry.replace(
+                    agent=carry.agent.replace(actor_params=params)))
+            return carry if trainer.mfs is None else mfs.compile_transfers(trainer.mfs, carry)
 
         runners[method] = (init, cycle, solver)
     return runners

@@ -760,12 +760,10 @@ def decide(mfs: MFS, solver: Solver | None, index: np.ndarray, puzzle: PuzzleFla
            expert_horizon: int) -> tuple[Decisions, dict]:
     """Host side: the puzzles of the paused environments `index` (S, K) (padding: E), solved
     (mfs) or handed to the expert, as Decisions (S, K, ...) and the chunk's counts per seed."""
-    seeds, rows = index.shape
-    n = puzzle.component.shape[-1]
+    seeds = index.shape[0]
     decided = index < mfs.num_envs
-    rewind = np.zeros((seeds, rows), bool)
-    action = np.zeros((seeds, rows, mfs.horizon, n, 2), np.float32)
-    length = np.zeros((seeds, rows, n), np.int32)
+    decisions = no_decisions(mfs, index, puzzle.component.shape[-1])
+    rewind, action, length = decisions.rewind, decisions.plan_action, decisions.plan_length
     found, solved, lf, last_lf = (np.zeros(seeds, np.int64) for _ in range(4))
     puzzles = [(s, p) for s in range(seeds) for p in extract_puzzles(
         jax.tree.map(lambda x: x[s], puzzle)._replace(found=decided[s]))]  # p.env: a row
@@ -792,8 +790,28 @@ def decide(mfs: MFS, solver: Solver | None, index: np.ndarray, puzzle: PuzzleFla
     counts = {"puzzles_found": found, "puzzles_solved": solved, "lf_samples": lf,
               "rewinds": rewind.sum(axis=1), "retries": retries.sum(axis=1)}
     last = {"searched": found > 0, "lf_steps": last_lf}
-    return Decisions(index=index, rewind=rewind, plan_action=action,
-                     plan_length=length), counts, last
+    return decisions, counts, last
+
+
+def no_decisions(mfs: MFS, index: np.ndarray, n: int) -> Decisions:
+    """Decisions (S, K, ...) for the environments `index` (S, K) of n vehicles that rewind
+    nothing and install no plan (host arrays, for `decide` to fill)."""
+    seeds, rows = index.shape
+    return Decisions(index=index, rewind=np.zeros((seeds, rows), bool),
+                     plan_action=np.zeros((seeds, rows, mfs.horizon, n, 2), np.float32),
+                     plan_length=np.zeros((seeds, rows, n), np.int32))
+
+
+def compile_transfers(mfs: MFS, carry: TrainCarry) -> TrainCarry:
+    """Compile `paused_puzzles` and `resolve` for every `rows_bucket` size with padding rows
+    only, which change nothing, so that no later cycle stops to compile them (a benchmark's
+    steady state from its first cycle). -> the carry (resolve donates it)."""
+    seeds, n = carry.key.shape[0], carry.env_state.sim.active.shape[-1]
+    for rows in sorted({rows_bucket(count, mfs.num_envs) for count in range(1, mfs.num_envs + 1)}):
+        index = np.full((seeds, rows), mfs.num_envs, np.int32)
+        jax.block_until_ready(mfs.paused_puzzles(carry, index))
+        carry = mfs.resolve(carry, no_decisions(mfs, index, n))
+    return carry
 
 
 def fetch_paused(mfs: MFS, carry: TrainCarry, paused: np.ndarray):

@@ -335,3 +335,13 @@ def test_runner_refuses_expert_without_a_saved_policy(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert out.returncode != 0
     assert "MFSConfig.expert_path='' is invalid" in out.stderr, out.stderr[-2000:]
+
+
+def test_compile_transfers_changes_nothing_and_leaves_nothing_to_compile(trainer):
+    carry = trainer.init(jnp.stack([jax.random.PRNGKey(7 + s) for s in range(TRAIN.seeds)]))
+    before = jax.device_get(carry)
+    carry = mfs.compile_transfers(trainer.mfs, carry)
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(carry), before)
+    traces = trainer.mfs.traces
+    for rows in (1, 2, 3):  # rows_bucket of 1..3 environments: 1, 2 and (capped at E) 3
+        assert traces[f"resolve/{rows}"] == traces[f"paused_puzzles/{rows}"] == 1, traces
