@@ -85,7 +85,8 @@ def ours_epoch(num_envs: int, sim_cfg: SimConfig, sac_cfg: SACConfig,
     """mfsjax's trainer at E environments as `train` runs method sac; the returned
     epoch(split) runs one device epoch of `cycles` cycles (acting and updating from the
     first: no warm-up) and blocks. split is left alone: an epoch is one call."""
-    train_cfg = train_cfg.replace(method="sac", num_envs=num_envs, eval_every=cycles)
+    train_cfg = train_cfg.replace(method="sac", num_envs=num_envs, cycles=cycles,
+                                  eval_every=cycles)
     sac_cfg = sac_cfg.replace(warmup_steps=0)
     trainer = make_trainer(train_cfg, sim_cfg, sac_cfg)
     explorer = EXPLORERS["sac"](trainer, train_cfg, sim_cfg, None, sac_cfg)
