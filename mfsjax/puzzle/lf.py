@@ -124,9 +124,11 @@ def _expand_batch(start, aim, queue, obstacles, cfg: SimConfig, t_multi: int, ma
         near = ((x[..., None] - fixed[..., 0]) ** 2 + (y[..., None] - fixed[..., 1]) ** 2
                 < threshold).any(-1)  # (B, k, A, S)
         wall = wall | np.any(presence & near, axis=-1)
-    at_last = lambda a: np.take_along_axis(a, last, axis=-1)[..., 0]
-    end = np.stack([at_last(x), at_last(y),
-                    dynamics.wrap_angle(start[..., 0, 2] + at_last(turn))], axis=-1)
+    rows, stop = np.arange(last.size), last.ravel()
+    at_last = lambda a: a.reshape(-1, size)[rows, stop].reshape(queue.shape)
+    end = np.empty(queue.shape + (3,))
+    end[..., 0], end[..., 1] = at_last(x), at_last(y)
+    end[..., 2] = dynamics.wrap_angle(start[..., 0, 2] + at_last(turn))
     return end, arrived, wall.tolist(), _pair_crash(x, y, presence, threshold)
 
 
