@@ -101,16 +101,17 @@ class _Table:
         return np.zeros(shape, dtype) if fill == 0 else np.full(shape, fill, dtype)
 
 
-def state_key(pose, active, grid) -> tuple:
-    """A state's key for prune_visited: which vehicles are active and their cells."""
-    cell = np.floor(pose[active] / (grid[0], grid[0], grid[1])).astype(np.int64)
-    return (active.tobytes(), cell.tobytes())
+def state_key(pose, active, grid) -> bytes:
+    """One state's key for prune_visited (pose (n, 3), active (n,), grid: visited_grid), as
+    `state_keys` gives it, so the one-by-one search and the frontier prune alike."""
+    return state_keys(np.zeros(1, np.int64), pose[None], active[None],
+                      np.array([grid[0], grid[0], grid[1]]))[0]
 
 
 def state_keys(owner, pose, active, cell_size) -> list[bytes]:
-    """`state_key` of G states (pose (G, n, 3), active (G, n)) of the searches `owner` (G,),
-    each one bytes string that also holds its search: two are equal exactly when the search,
-    the active flags and the active vehicles' cells are (a parked vehicle's cell reads 0).
+    """The prune_visited keys of G states (pose (G, n, 3), active (G, n)) of the searches
+    `owner` (G,), one bytes string each: two are equal exactly when the search, the active
+    flags and the active vehicles' cells are (a parked vehicle's cell reads 0).
     cell_size: (3,) the grid's (metres, metres, radians)."""
     cell = np.floor(pose / cell_size).astype(np.int64)
     rows = np.concatenate([owner[:, None], active, np.where(active[..., None], cell, 0)
