@@ -213,9 +213,9 @@ class _Searches:
 
 
 def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
-    """The searches of puzzles [(pose (n, 3), target (n, 2), obstacles (m, 2))] (float64
-    arrays) under SearchConfig `search` (its trace aside): per puzzle (success, actions
-    (steps, n, 2), lf_steps, nodes, depth) as in `search.Plan`."""
+    """The searches of puzzles [(pose (n, 3), target (n, 2), obstacles (m, 2))] (arrays,
+    copied into float64 tables) under SearchConfig `search` (its trace aside): per puzzle
+    (success, actions (steps, n, 2), lf_steps, nodes, depth) as in `search.Plan`."""
     if len(puzzles) == 0:
         return []
     setup = _Setup(puzzles, cfg, search)
@@ -244,6 +244,17 @@ def _round(setup: _Setup, state: _Searches, run):
     if fresh.any():
         _expand(setup, state, ids[fresh])
         state.expanded[run[fresh]] += 1
+    go = _choose(setup, state, run, ids)
+    if go[0].size:
+        _push(setup, state, *go)
+    return run[status[run] == RUNNING]
+
+
+def _choose(setup: _Setup, state: _Searches, run, ids):
+    """Move the cursor of each top `ids` of searches `run` past its next open child, counting
+    the children tried; fail a search whose budget is spent first, pop a top with no open
+    child left (failing an emptied search). -> (run, ids, column) of the children to push."""
+    nodes, top, status = state.nodes, state.top, state.status
     cursor, undo = nodes.cursor[ids], nodes.undo[ids]
     columns = setup.columns
     open_ = ~nodes.crash[ids] & (columns >= cursor[:, None]) & (columns != undo[:, None])
@@ -254,15 +265,13 @@ def _round(setup: _Setup, state: _Searches, run):
     left_ = (setup.search.t_max - state.lf_steps[run]) // setup.t_multi
     spent = tried > left_  # the budget ends before the child (or the node's last child)
     state.lf_steps[run] += np.minimum(tried, left_) * setup.t_multi
-    status[run[spent]] = FAILED
-    back = ~has & ~spent
-    top[run[back]] -= 1
-    status[run[back & (top[run] < 0)]] = FAILED
     go = has & ~spent
-    if go.any():
-        nodes.cursor[ids[go]] = column[go] + 1
-        _push(setup, state, run[go], ids[go], column[go])
-    return run[status[run] == RUNNING]
+    nodes.cursor[ids[go]] = column[go] + 1
+    back = ~has & ~spent
+    height = top[run] - back
+    top[run] = height
+    status[run[spent | (height < 0)]] = FAILED
+    return run[go], ids[go], column[go]
 
 
 def _expand(setup: _Setup, state: _Searches, ids):
@@ -277,10 +286,11 @@ def _expand(setup: _Setup, state: _Searches, ids):
     parent = ids[node_r]
     owner, start = nodes.owner[parent], nodes.pose[parent, vehicle]  # (V,), (V, 3)
     queue, x, y, presence, arrived, end = _trajectories(setup, start, setup.target[owner, vehicle])
+    crash = setup.beyond[k]
     wall = _solo_crashes(setup, start, owner, x, y, presence)
-    chosen = setup.by_slot[k[node_r], slot]  # (V, L) each row's queue position per child
-    crash = np.logical_or.reduceat(wall[np.arange(len(wall))[:, None], chosen],
-                                   row_start) | setup.beyond[k]
+    if wall is not None:
+        chosen = setup.by_slot[k[node_r], slot]  # (V, L) each row's queue position per child
+        crash |= np.logical_or.reduceat(wall[np.arange(len(wall))[:, None], chosen], row_start)
     if setup.width > 1 and k.max() > 1:
         _add_pair_crashes(setup, crash, k, row_start, start, x, y, presence)
     nodes.k[ids], nodes.crash[ids], nodes.expanded[ids] = k, crash, True
@@ -318,8 +328,9 @@ def _trajectories(setup: _Setup, start, aim):
 
 def _solo_crashes(setup: _Setup, start, owner, x, y, presence):
     """(V, A): whether each trajectory leaves the walls or meets one of its puzzle's
-    obstacles (only the obstacles it can reach from `start` are checked)."""
-    wall = np.zeros(x.shape[1:], dtype=bool)
+    obstacles (only the obstacles it can reach from `start` are checked); None where no
+    trajectory can."""
+    wall = None
     if setup.cfg.walls:
         limit = setup.limit
         wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=0)
@@ -328,6 +339,7 @@ def _solo_crashes(setup: _Setup, start, owner, x, y, presence):
         gap = ((fixed - start[:, None, :2]) ** 2).sum(-1)
         close = np.flatnonzero((gap < setup.obstacle_reach).any(1))
         if close.size:
+            wall = np.zeros(x.shape[1:], dtype=bool) if wall is None else wall
             fixed = fixed[close][:, None]  # (C, 1, M, 2)
             near = ((x[:, close, :, None] - fixed[..., 0]) ** 2
                     + (y[:, close, :, None] - fixed[..., 1]) ** 2 < setup.threshold).any(-1)
@@ -383,7 +395,8 @@ def _push(setup: _Setup, state: _Searches, run, ids, column):
     action[which, vehicle] = rows.queue[r, p]
     if state.visited is not None:
         fresh = _unvisited(setup, state.visited, run, pose, active)
-        run, ids, pose, active, action = (a[fresh] for a in (run, ids, pose, active, action))
+        if not fresh.all():
+            run, ids, pose, active, action = (a[fresh] for a in (run, ids, pose, active, action))
     new = nodes.add(len(run))
     depth = nodes.depth[ids] + 1
     nodes.pose[new], nodes.active[new], nodes.action[new] = pose, active, action

@@ -27,6 +27,7 @@ _check = checker("SearchConfig")
 # below this many puzzles the generators are faster: a frontier round costs a fixed ~200 NumPy
 # calls (docs/performance.md, the batched search)
 FRONTIER_MIN = 3
+_NO_OBSTACLES = np.zeros((0, 2))
 
 
 @dataclass(frozen=True)
@@ -133,15 +134,16 @@ def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
 
 
 def _parse(index: int, puzzle) -> tuple:
-    """(pose, target[, obstacles]) -> float64 (pose (n, 3), target (n, 2), obstacles (m, 2))."""
+    """(pose, target[, obstacles]) -> arrays (pose (n, 3), target (n, 2), obstacles (m, 2)),
+    checked, in the dtype given: the frontier converts them to float64 in one copy per
+    chunk, the generators one by one."""
     pose, target, *fixed = puzzle
-    pose = np.asarray(pose, dtype=np.float64)
-    target = np.asarray(target, dtype=np.float64)
+    pose, target = np.asarray(pose), np.asarray(target)
     if pose.ndim != 2 or pose.shape[1] != 3 or target.shape != (len(pose), 2):
         raise ValueError(f"puzzle {index}: pose {pose.shape} and target {target.shape}: "
                          f"allowed (n, 3) and (n, 2)")
-    obstacles = fixed[0] if fixed and fixed[0] is not None else np.zeros((0, 2))
-    obstacles = np.asarray(obstacles, dtype=np.float64)
+    obstacles = fixed[0] if fixed and fixed[0] is not None else _NO_OBSTACLES
+    obstacles = np.asarray(obstacles)
     if obstacles.ndim != 2 or obstacles.shape[1] < 2:
         raise ValueError(f"puzzle {index}: obstacles {obstacles.shape}: allowed (m, 2)")
     return pose, target, obstacles[:, :2]
@@ -161,8 +163,8 @@ def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Pla
             plans[index] = stop.value
             pending.pop(index, None)
 
-    for index, (pose, target, obstacles) in enumerate(puzzles):
-        searches[index] = _search(pose, target, search, obstacles)
+    for index, puzzle in enumerate(puzzles):
+        searches[index] = _search(*(np.asarray(a, dtype=np.float64) for a in puzzle), search)
         resume_search(index, None)
     while pending:
         requests = list(pending.items())
@@ -173,7 +175,7 @@ def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Pla
     return plans
 
 
-def _search(pose, target, search: SearchConfig, obstacles):
+def _search(pose, target, obstacles, search: SearchConfig):
     """The search of one puzzle as a generator: it yields each node's expansion request
     (pose, target, vehicles, None for the preference queues, obstacles), is sent the
     Expansion, and returns the Plan."""
