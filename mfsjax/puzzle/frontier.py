@@ -75,7 +75,8 @@ def _segments(counts):
 
 class _Table:
     """Named arrays that share a first axis and grow by doubling; new rows hold each
-    column's fill value (name=(shape, dtype[, fill]), fill 0 unless given)."""
+    column's fill value (name=(shape, dtype[, fill]), fill 0 unless given; None leaves them
+    unset, for columns always written before they are read)."""
 
     def __init__(self, capacity: int, **columns):
         self.size, self.capacity = 0, capacity
@@ -84,7 +85,8 @@ class _Table:
                         for name, spec in columns.items()}
         self.__dict__.update(self.columns)
 
-    def add(self, count: int) -> np.ndarray:
+    def add(self, count: int) -> slice:
+        """Rows for `count` new entries (a slice: writing to one is cheaper than to indices)."""
         if self.size + count > self.capacity:
             self.capacity = max(2 * self.capacity, self.size + count)
             for name, old in self.columns.items():
@@ -92,12 +94,13 @@ class _Table:
                 new[:self.size] = old[:self.size]
                 self.columns[name] = new
             self.__dict__.update(self.columns)
-        ids = np.arange(self.size, self.size + count)
         self.size += count
-        return ids
+        return slice(self.size - count, self.size)
 
     def _new(self, shape, name, dtype):
-        fill = self.fill[name]  # zeros are allocated lazily, so a generous capacity is free
+        fill = self.fill[name]
+        if fill is None:
+            return np.empty(shape, dtype)
         return np.zeros(shape, dtype) if fill == 0 else np.full(shape, fill, dtype)
 
 
@@ -115,7 +118,7 @@ def state_keys(owner, pose, active, cell_size) -> list[bytes]:
     cell_size: (3,) the grid's (metres, metres, radians)."""
     cell = np.floor(pose / cell_size).astype(np.int64)
     rows = np.concatenate([owner[:, None], active, np.where(active[..., None], cell, 0)
-                           .reshape(len(owner), -1)], axis=1).astype(np.int64)
+                           .reshape(len(owner), -1)], axis=1).astype(np.int64, copy=False)
     return rows.view(np.dtype((np.void, rows.shape[1] * 8))).ravel().tolist()
 
 
@@ -179,8 +182,8 @@ class _Setup:
 
 class _Searches:
     """The searches' shared state: the node and row tables, and per search its stack of nodes
-    (B, depth + 1) and top, status, LF steps, nodes expanded and deepest depth; with
-    prune_visited, one set of the states the searches have visited (`state_keys`)."""
+    (B, depth + 1) and top, status and LF steps; with prune_visited, one set of the states the
+    searches have visited (`state_keys`)."""
 
     def __init__(self, puzzles, setup: _Setup):
         count, width, search = len(puzzles), setup.width, setup.search
@@ -188,12 +191,14 @@ class _Searches:
                             action=((width,), np.int64), depth=((), np.int64),
                             owner=((), np.int64), expanded=((), bool), k=((), np.int64),
                             row=((), np.int64), cursor=((), np.int64), undo=((), np.int64, -1),
-                            crash=((setup.length,), bool))  # new: not expanded, cursor 0, no undo
-        self.rows = _Table(32 * count, vehicle=((), np.int64), queue=((setup.actions,), np.int64),
-                           end=((setup.actions, 3), np.float64),
-                           arrived=((setup.actions,), bool))
+                            crash=((setup.length,), bool, None))  # new: not expanded, no undo
+        self.rows = _Table(32 * count, vehicle=((), np.int64, None),  # written by _expand
+                           queue=((setup.actions,), np.int64, None),
+                           end=((setup.actions, 3), np.float64, None),
+                           arrived=((setup.actions,), bool, None))
         nodes = self.nodes
-        roots = nodes.add(count)
+        nodes.add(count)
+        roots = np.arange(count)
         nodes.pose[setup.owner_v, setup.slot_v] = np.concatenate([p[0] for p in puzzles])
         nodes.active[roots] = np.arange(width) < setup.sizes[:, None]
         nodes.action[roots] = -1
@@ -204,8 +209,6 @@ class _Searches:
         self.top = np.zeros(count, dtype=np.int64)
         self.status = np.zeros(count, dtype=np.int8)
         self.lf_steps = np.zeros(count, dtype=np.int64)
-        self.expanded = np.zeros(count, dtype=np.int64)
-        self.deepest = np.zeros(count, dtype=np.int64)
         self.visited = None
         if search.prune_visited:
             self.visited = set(state_keys(roots, nodes.pose[roots], nodes.active[roots],
@@ -223,8 +226,13 @@ def solve_frontier(puzzles, cfg: SimConfig, search) -> list[tuple]:
     run = np.arange(len(puzzles))
     while run.size:
         run = _round(setup, state, run)
-    return _plans(setup.sizes, state.status, state.stack, state.top, state.nodes.action,
-                  state.lf_steps, state.expanded, state.deepest, setup.t_multi)
+    nodes = state.nodes
+    owner, depth = nodes.owner[:nodes.size], nodes.depth[:nodes.size]
+    expanded = np.bincount(owner[nodes.expanded[:nodes.size]], minlength=len(puzzles))
+    deepest = np.zeros(len(puzzles), dtype=np.int64)
+    np.maximum.at(deepest, owner, depth)  # the deepest node each search pushed
+    return _plans(setup.sizes, state.status, state.stack, state.top, nodes.action,
+                  state.lf_steps, expanded, deepest, setup.t_multi)
 
 
 def _round(setup: _Setup, state: _Searches, run):
@@ -243,7 +251,6 @@ def _round(setup: _Setup, state: _Searches, run):
         fresh = ~nodes.expanded[ids]
     if fresh.any():
         _expand(setup, state, ids[fresh])
-        state.expanded[run[fresh]] += 1
     go = _choose(setup, state, run, ids)
     if go[0].size:
         _push(setup, state, *go)
@@ -298,7 +305,7 @@ def _expand(setup: _Setup, state: _Searches, ids):
         nodes.undo[ids] = _undo_columns(setup, nodes, ids, parent, vehicle, queue, k, slot,
                                         row_start)
     new = state.rows.add(len(vehicle))
-    nodes.row[ids] = new[row_start]
+    nodes.row[ids] = new.start + row_start
     rows = state.rows
     rows.vehicle[new], rows.queue[new], rows.end[new], rows.arrived[new] = (
         vehicle, queue, end, arrived)
@@ -351,13 +358,14 @@ def _add_pair_crashes(setup: _Setup, crash, k, row_start, start, x, y, presence)
     """Flag in crash (N, L) the children where a pair of the node's vehicles meets (only the
     pairs that start within reach of each other are checked)."""
     node_p, pair = np.nonzero(setup.pair_valid[k])  # node-major
-    k_p = k[node_p]
-    ri, rj = row_start[node_p] + setup.first[k_p, pair], row_start[node_p] + setup.second[k_p, pair]
+    k_p, base = k[node_p], row_start[node_p]
+    ri, rj = base + setup.first[k_p, pair], base + setup.second[k_p, pair]
     gap = start[ri, :2] - start[rj, :2]
     near = np.flatnonzero((gap * gap).sum(1) < setup.pair_reach)
     if not near.size:
         return
-    node_p, pair, k_p, ri, rj = node_p[near], pair[near], k_p[near], ri[near], rj[near]
+    if near.size < len(ri):
+        node_p, pair, k_p, ri, rj = node_p[near], pair[near], k_p[near], ri[near], rj[near]
     dx = x[:, ri, :, None] - x[:, rj, None, :]  # (S, P, A, A)
     dy = y[:, ri, :, None] - y[:, rj, None, :]
     both = presence[:, ri, :, None] & presence[:, rj, None, :]
@@ -402,8 +410,7 @@ def _push(setup: _Setup, state: _Searches, run, ids, column):
     nodes.pose[new], nodes.active[new], nodes.action[new] = pose, active, action
     nodes.depth[new], nodes.owner[new] = depth, run
     state.top[run] += 1
-    state.stack[run, state.top[run]] = new
-    state.deepest[run] = np.maximum(state.deepest[run], depth)
+    state.stack[run, state.top[run]] = np.arange(new.start, new.stop)
     state.status[run[~active.any(1)]] = SOLVED
 
 
