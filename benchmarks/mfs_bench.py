@@ -65,11 +65,11 @@ actor (`mfsjax.train.train`'s actor.msgpack) both start from instead of a fresh 
             tally = Tally.zeros(1)
             if trainer.mfs is None:
                 carry, chunk = trainer.rollout_chunk(carry, acting)
-            else:
+                carry = trainer.store_chunk(carry, chunk)
+            else:  # stored as `train` stores it, in the call that ends the cycle
                 carry, chunk, tally = mfs.run_cycle(trainer.mfs, solver, carry, c, acting, None,
-                                                    tally, timings)
+                                                    tally, timings, store=True)
             trainer.cycle_metrics(chunk)
-            carry = trainer.store_chunk(carry, chunk)
             carry, _ = trainer.update_k(carry)
             jax.block_until_ready(carry)
             return carry, tally

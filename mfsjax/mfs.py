@@ -697,6 +697,7 @@ class MFS(NamedTuple):
     resolve: Callable  # carry, Decisions (S, K, ...) -> carry
     paused_puzzles: Callable  # carry, (S, K) env index -> PuzzleFlags (S, K, ...)
     finish: Callable  # carry, cycle -> carry, Trajectory (S, T, E, ...), counts
+    finish_stored: Callable | None  # finish with the store in it (`Explorer.stores`)
     mfs_cfg: MFSConfig
     expert: bool
     horizon: int  # plan horizon H
@@ -712,11 +713,12 @@ class MFS(NamedTuple):
 
 def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs: int,
              sac: SAC | None = None, expert: bool = False, cycles: int = 1,
-             constrain: Callable | None = None) -> MFS:
+             constrain: Callable | None = None, store: Callable | None = None) -> MFS:
     """Jit and vmap over seeds the functions of `make_seed_rollout` (expert: act with
     sac.act_mean of the expert's parameters instead of plans; cycles: the run's, for the
     search gate; constrain: the trainer's carry -> carry sharding constraint, applied to
-    every carry out).
+    every carry out; store: one seed's carry, Trajectory -> carry with it in the buffer, for
+    `finish_stored`).
 
     A chunk's while loop runs outside the vmap over seeds, each seed's step masking itself
     once it is done: a vmapped while loop would select between the old and the new carry every
@@ -732,8 +734,21 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
         resolve=carry_jit(jax.vmap(seed.resolve), constrain),
         paused_puzzles=jax.jit(jax.vmap(seed.paused_puzzles)),
         finish=carry_jit(jax.vmap(seed.finish, in_axes=(0, None)), constrain),
+        finish_stored=None if store is None else carry_jit(
+            jax.vmap(functools.partial(_finish_stored, seed.finish, store), in_axes=(0, None)),
+            constrain),
         mfs_cfg=mfs_cfg, expert=expert, horizon=mfs_cfg.plan_horizon(env.cfg.max_steps),
         num_envs=num_envs, traces=traces)
+
+
+def _finish_stored(finish: Callable, store: Callable, carry: TrainCarry, cycle):
+    """`finish` and `store` of one seed in one call: the episode buffers go straight into the
+    replay buffer, not first out into a Trajectory (at E = 1024 the observations alone are
+    0.3 GB). -> carry, the Trajectory without obs, next_obs and sim, counts."""
+    carry, trajectory, counts = finish(carry, cycle)
+    carry = store(carry, trajectory)
+    transitions = trajectory.transitions._replace(obs=None, next_obs=None)
+    return carry, trajectory._replace(transitions=transitions, sim=None), counts
 
 
 def _run_chunk(seed: SeedRollout, run_ahead: int, traces: Counter, carry: TrainCarry, cycle,
@@ -826,10 +841,12 @@ def fetch_paused(mfs: MFS, carry: TrainCarry, paused: np.ndarray):
 
 
 def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, uniform,
-              expert_params, tally: Tally, timings: Counter | None = None):
+              expert_params, tally: Tally, timings: Counter | None = None,
+              store: bool = False):
     """Cycle `cycle` (counted from carry.explore's init): chunks until every environment has
     finished that episode, the host deciding each chunk's puzzles. -> carry, Trajectory
-    (S, T, E, ...), tally.
+    (S, T, E, ...), tally. With store, the cycle's transitions are stored as it ends
+    (`MFS.finish_stored`, `Explorer.stores`).
 
     With overlap_search the puzzles of a chunk are decided while the next chunk runs on the
     device (its paused environments wait that chunk out), else before it starts.
@@ -862,7 +879,7 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
                 pending = None
         if complete.all():
             break
-    carry, trajectory, counts = mfs.finish(carry, cycle_arg)
+    carry, trajectory, counts = (mfs.finish_stored if store else mfs.finish)(carry, cycle_arg)
     hf, planned, gated_out = jax.device_get(counts)
     return carry, trajectory, tally.add(hf_samples=hf, plan_transitions=planned,
                                         puzzles_gated_out=gated_out,
@@ -893,9 +910,11 @@ def _decide_and_resolve(mfs: MFS, solver: Solver | None, carry: TrainCarry, pend
 def mfs_explorer(mfs: MFS, solver: Solver) -> Explorer:
     """Method mfs: every cycle is `run_cycle` with the solver's searches; close() ends the
     solver's pool."""
+    stores = mfs.finish_stored is not None
+
     def run(carry, cycle, uniform, tally):
-        return run_cycle(mfs, solver, carry, cycle, uniform, None, tally)
-    return Explorer(init=lambda: None, run_cycle=run, close=solver.close)
+        return run_cycle(mfs, solver, carry, cycle, uniform, None, tally, store=stores)
+    return Explorer(init=lambda: None, run_cycle=run, close=solver.close, stores=stores)
 
 
 def expert_explorer(mfs: MFS, expert_path: str, template: Callable) -> Explorer:
@@ -906,6 +925,9 @@ def expert_explorer(mfs: MFS, expert_path: str, template: Callable) -> Explorer:
     def init():
         expert["params"] = load_expert(expert_path, template())
 
+    stores = mfs.finish_stored is not None
+
     def run(carry, cycle, uniform, tally):
-        return run_cycle(mfs, None, carry, cycle, uniform, expert["params"], tally)
-    return Explorer(init=init, run_cycle=run, close=lambda: None)
+        return run_cycle(mfs, None, carry, cycle, uniform, expert["params"], tally,
+                         store=stores)
+    return Explorer(init=init, run_cycle=run, close=lambda: None, stores=stores)

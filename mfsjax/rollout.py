@@ -78,12 +78,17 @@ class Explorer(NamedTuple):
     run_epoch, where the method's whole epoch runs on the device (sac; None where the cycles
     need the host, as mfs's searches do): run_epoch(carry, tally) -> (carry, tally,
     EpochOutputs) runs an epoch's cycles, each rolled out, stored and updated, as one compiled
-    call without a host wait between them."""
+    call without a host wait between them.
+
+    stores: run_cycle has put the cycle's transitions in the replay buffer itself (in the
+    compiled call that ends the cycle, so they are never copied out first), and its
+    Trajectory leaves out what only storing needs (transitions.obs and next_obs, sim: None)."""
 
     init: Callable[[], None]
     run_cycle: Callable
     close: Callable[[], None]
     run_epoch: Callable | None = None
+    stores: bool = False
 
 
 class EpochOutputs(NamedTuple):

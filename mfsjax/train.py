@@ -303,7 +303,9 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
         init=jax.jit(lambda keys: constrain(jax.vmap(init_seed)(keys))),
         rollout_chunk=seeded(functools.partial(_rollout_seed, rollout,
                                                train_cfg.steps_per_cycle), in_axes=(0, None)),
-        store_chunk=seeded(_store_seed),
+        # vmapped even over one seed: unbatched (`_one_seed`), the buffer's write took 6.7x as
+        # long at E = 1024 on a CPU (0.67 s against 0.10 s, one core)
+        store_chunk=carry_jit(jax.vmap(_store_seed), constrain),
         update_k=seeded(functools.partial(_update_seed, sac, train_cfg.updates_per_cycle)),
         evaluate=seeded(lambda actor, naive: evaluate_one(EvalParams(actor, naive)),
                         carry_out=False, in_axes=(0, None)),
@@ -320,7 +322,7 @@ def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC, mfs_cfg: MFS
         return None
     return mfs.make_mfs(env, explore_policy(sac), mfs_cfg, train_cfg.num_envs, sac,
                         expert=train_cfg.method == "expert", cycles=train_cfg.cycles,
-                        constrain=constrain)
+                        constrain=constrain, store=_store_seed)
 
 
 def _sac_explorer(trainer: Trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig,
@@ -574,7 +576,8 @@ def _run_cycle(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
     carry, trajectory, tally = explorer.run_cycle(carry, cycle, uniform, tally)
     raise_if_nonfinite_actions(trajectory, cycle)
     cycle_metrics = trainer.cycle_metrics(trajectory)
-    carry = trainer.store_chunk(carry, trajectory)
+    if not explorer.stores:
+        carry = trainer.store_chunk(carry, trajectory)
     update_metrics = None
     warm = first_step + train_cfg.steps_per_cycle >= sac_cfg.warmup_steps
     if warm and train_cfg.updates_per_cycle > 0:
