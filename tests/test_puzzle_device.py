@@ -21,7 +21,7 @@ from mfsjax.puzzle import (
     solve,
     step_plans,
 )
-from mfsjax.puzzle.detector import LINK_TOLERANCE
+from mfsjax.puzzle.detector import LINK_TOLERANCE, PuzzleFlags
 from mfsjax.sim import SimConfig
 
 N = 3
@@ -113,6 +113,40 @@ def test_dep_sets_are_the_connected_components():
     assert np.asarray(flags.found).tolist() == crashed.any(-1).tolist()
     sizes = [len(p.dep) for p in extract_puzzles(flags)]
     assert max(sizes) >= 3 and min(sizes) == 1 and sum(sizes) == crashed.sum()
+
+
+def test_extraction_matches_a_loop_over_each_environments_labels():
+    """Puzzles cut out of (T, E) flags at once are those of a loop over the found environments
+    and each one's distinct labels (any vehicle index may label a component), and unbatched
+    flags give env 0."""
+    steps, envs, n = 3, 5, 6
+    rng = np.random.default_rng(1)
+    component = np.where(rng.random((steps, envs, n)) < 0.6,
+                         rng.integers(0, n, (steps, envs, n)), -1).astype(np.int32)
+    flags = PuzzleFlags(found=rng.random((steps, envs)) < 0.7, component=component,
+                        t_start=rng.integers(0, 50, (steps, envs)),
+                        t=rng.integers(50, 99, (steps, envs)),
+                        pose=rng.normal(size=(steps, envs, n, 3)),
+                        target=rng.normal(size=(steps, envs, n, 2)))
+    expected = []
+    for t, e in np.argwhere(flags.found):
+        for label in np.unique(component[t, e][component[t, e] >= 0]):
+            dep = component[t, e] == label
+            expected.append((e, flags.t_start[t, e], flags.t[t, e], tuple(np.flatnonzero(dep)),
+                             flags.pose[t, e][dep], flags.target[t, e][dep],
+                             flags.pose[t, e][~dep, :2]))
+    puzzles = extract_puzzles(flags)
+    assert len(puzzles) == len(expected) > 10
+    for got, want in zip(puzzles, expected):
+        assert (got.env, got.t_start, got.t, got.dep) == want[:4]
+        for a, b in zip(got[4:], want[4:]):
+            np.testing.assert_array_equal(a, b)
+    one = jax.tree.map(lambda x: x[0, 0], flags)._replace(found=np.bool_(True))
+    assert [p.dep for p in extract_puzzles(one)] == [
+        tuple(np.flatnonzero(component[0, 0] == label))
+        for label in np.unique(component[0, 0][component[0, 0] >= 0])]
+    assert all(p.env == 0 for p in extract_puzzles(one))
+    assert extract_puzzles(one._replace(found=np.bool_(False))) == []
 
 
 def test_detector_batches_over_environments_and_chunks():

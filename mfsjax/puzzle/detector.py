@@ -124,16 +124,30 @@ def detect(history: History, crashed, crash_pose, cfg: SimConfig, floor=0) -> Pu
 
 def extract_puzzles(flags: PuzzleFlags) -> list[Puzzle]:
     """Host side: one Puzzle per crash component, in the flags' order (time, then environment
-    when the flags carry a leading time axis from a chunk; env 0 without batch axes)."""
+    when the flags carry a leading time axis from a chunk; env 0 without batch axes), each
+    environment's components by ascending label. The components of all the flags are cut out
+    at once, so a chunk's thousands cost a few NumPy calls and one Puzzle each."""
     flags = jax.tree.map(np.asarray, flags)
-    puzzles = []
-    for index in map(tuple, np.argwhere(flags.found)):
-        component = flags.component[index]
-        for label in np.unique(component[component >= 0]):
-            dep = component == label
-            puzzles.append(Puzzle(env=int(index[-1]) if index else 0,
-                                  t_start=int(flags.t_start[index]), t=int(flags.t[index]),
-                                  dep=tuple(int(i) for i in np.flatnonzero(dep)),
-                                  pose=flags.pose[index][dep], target=flags.target[index][dep],
-                                  others=flags.pose[index][~dep, :2]))
-    return puzzles
+    n = flags.component.shape[-1]
+    found = np.flatnonzero(flags.found)  # flat (time, env) indices
+    component = flags.component.reshape(-1, n)[found]  # (F, n)
+    ranked = np.sort(component, axis=-1)
+    label = (ranked >= 0) & np.concatenate(
+        [np.ones((len(found), 1), bool), ranked[:, 1:] != ranked[:, :-1]], axis=-1)
+    row, slot = np.nonzero(label)  # one per puzzle, rows in order, labels ascending
+    if not row.size:
+        return []
+    where = found[row]
+    dep = component[row] == ranked[row, slot][:, None]  # (P, n)
+    pose = flags.pose.reshape(-1, n, 3)[where]
+    target = flags.target.reshape(-1, n, 2)[where]
+    mine = np.cumsum(dep.sum(-1))[:-1]
+    theirs = np.cumsum(n - dep.sum(-1))[:-1]
+    envs = flags.found.shape[-1] if flags.found.ndim else 1
+    return [Puzzle(env=env, t_start=t_start, t=t, dep=tuple(d.tolist()), pose=p, target=g,
+                   others=o)
+            for env, t_start, t, d, p, g, o in zip(
+                (where % envs).tolist(), flags.t_start.reshape(-1)[where].tolist(),
+                flags.t.reshape(-1)[where].tolist(), np.split(np.nonzero(dep)[1], mine),
+                np.split(pose[dep], mine), np.split(target[dep], mine),
+                np.split(pose[~dep][:, :2], theirs))]
