@@ -14,14 +14,12 @@ from experiments.conf import MFS_PRESETS, register, to_dataclass
 from mfsjax import mfs, sim
 from mfsjax.mfs import MFSConfig, Solver, run_cycle
 from mfsjax.puzzle import SearchConfig, solve
-from mfsjax.sac import SACConfig
 from mfsjax.tally import Tally
 from mfsjax.train import TrainConfig, make_trainer, seed_keys, train
-from tests.test_mfs import HF, PLANT, T_PLANT, naive_hf_run, planted_cycle
+from tests.test_mfs import HF, PLANT, SAC_CFG, SIM, T_PLANT, TRAIN, naive_hf_run, planted_cycle
 
 SIM2 = sim.SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20,
                       arena_half_size=1.0)  # no walls, a small arena: crashes are frequent
-SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
 
 
 def test_the_gate_fades_as_the_authors_schedule():
@@ -71,13 +69,14 @@ def gate_cycles(cfg: MFSConfig, cycles: int, reached: float | None = None,
 @pytest.fixture(scope="module")
 def closed_gate():
     """The gate is open at cycle 0 and, with search_decay 50, closed from cycle 1
-    (p < 4e-6)."""
-    return gate_cycles(MFSConfig(search_decay=50.0, run_ahead=0, workers=0), 4)
+    (p < 4e-6); every vehicle counted as arrived before the first cycle, which the cycle fade
+    ignores."""
+    return gate_cycles(MFSConfig(search_decay=50.0, run_ahead=0, workers=0), 4, reached=1.0)
 
 
 def test_a_closed_gate_stores_every_crash_and_counts_it_gated_out(closed_gate):
     first, _, _ = closed_gate[0]
-    assert first["puzzles_gated_out"] == 0  # p = 1
+    assert first["puzzles_gated_out"] == 0 and first["puzzles_found"] > 0  # p = 1
     gated = 0
     for delta, chunk, _ in closed_gate[1:]:
         crash_steps = int(chunk.crashed.any(axis=-1).sum())  # two vehicles: one puzzle each
@@ -91,26 +90,23 @@ def test_a_closed_gate_stores_every_crash_and_counts_it_gated_out(closed_gate):
 
 
 def test_reached_is_the_moving_share_of_vehicles_that_arrived(closed_gate):
-    expected = 0.0
+    expected = 1.0  # as set before the first cycle
     for _, chunk, reached in closed_gate:
         expected = 0.9 * expected + 0.1 * chunk.arrived.any(axis=0).mean()
         assert reached == pytest.approx(expected, abs=1e-6)
-    assert expected > 0
+    assert 0 < expected < 1
 
 
-@pytest.mark.parametrize("fade", ["cycle", "reaches"])
-def test_the_reaches_gate_fades_with_arrivals_not_cycles(fade):
+def test_the_reaches_gate_fades_with_arrivals_not_cycles():
     """Three cycles of a 1000-cycle run with every vehicle counted as arrived: the cycle
-    fade's p is >= 0.9 there, the reaches fade's exp(-50 * reached) < 1e-19."""
-    cfg = MFSConfig(search_decay=50.0, search_fade=fade, run_ahead=0, workers=0)
+    fade's p would be >= 0.9 there (its gate ignores the arrivals: the closed gate's first
+    cycle), the reaches fade's exp(-50 * reached) < 1e-19 gates out every crash."""
+    cfg = MFSConfig(search_decay=50.0, search_fade="reaches", run_ahead=0, workers=0)
     cycles = gate_cycles(cfg, 3, reached=1.0, run_cycles=1000)
     found = sum(delta["puzzles_found"] for delta, _, _ in cycles)
     gated = sum(delta["puzzles_gated_out"] for delta, _, _ in cycles)
-    if fade == "cycle":
-        assert found > gated
-    else:
-        crash_steps = sum(int(chunk.crashed.any(axis=-1).sum()) for _, chunk, _ in cycles)
-        assert found == 0 and gated == crash_steps > 0
+    crash_steps = sum(int(chunk.crashed.any(axis=-1).sum()) for _, chunk, _ in cycles)
+    assert found == 0 and gated == crash_steps > 0
 
 
 def test_retry_goes_one_step_back_and_its_mark_is_spent_once():
@@ -180,19 +176,17 @@ GATED = MFSConfig(search_decay=3.0, search_window="start", failed_search="retry"
                   lf_neighbours="frozen", open_loop_plans=True,
                   search=SearchConfig(n_actions=3, drop_undo=True),
                   workers=0)
-TRAIN3 = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
-                     updates_per_cycle=4, eval_episodes=2, num_envs=8, checkpoint_every=0)
-SIM3 = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
 
 
 def test_a_gated_authors_run_resumes_exactly(tmp_path):
-    trainer = make_trainer(TRAIN3, SIM3, SAC_CFG, mfs_cfg=GATED)
-    whole, carry = train(TRAIN3, SIM3, SAC_CFG, progress=False, trainer=trainer,
-                         mfs_cfg=GATED)
+    """test_mfs's run (its SAC programs come from the session's compilation cache) under the
+    authors' options."""
+    trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=GATED)
+    whole, carry = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer, mfs_cfg=GATED)
     assert whole["puzzles_gated_out"][-1] > 0 and whole["puzzles_found"][-1] > 0
-    train(TRAIN3, SIM3, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False,
+    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False,
           trainer=trainer, mfs_cfg=GATED)
-    resumed, carry_resumed = train(TRAIN3, SIM3, SAC_CFG, run_dir=tmp_path, resume=True,
+    resumed, carry_resumed = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True,
                                    progress=False, trainer=trainer, mfs_cfg=GATED)
     for key in ("scores", "hf_samples", "lf_samples", "lf_samples_as_authors",
                 "puzzles_found", "puzzles_gated_out", "retries"):

@@ -13,16 +13,15 @@ import jax
 import numpy as np
 import pytest
 
-from mfsjax import mfs, sim
+from mfsjax import mfs
 from mfsjax.mfs import MFSConfig
-from mfsjax.sac import SACConfig
-from mfsjax.train import TrainConfig, make_trainer, train
+from mfsjax.train import make_trainer, train
+from tests import test_mfs
+from tests.test_mfs import SAC_CFG, SIM
 
-SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
-SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
-# no updates: the counts need no learning, and no update compiles
-TRAIN = TrainConfig(method="mfs", seeds=2, cycles=8, eval_every=4, steps_per_cycle=20,
-                    updates_per_cycle=0, eval_episodes=1, num_envs=3, checkpoint_every=0)
+# test_mfs's shapes, so that its compiled evaluation serves these runs; no updates: the counts
+# need no learning, and no update compiles
+TRAIN = test_mfs.TRAIN.replace(cycles=8, eval_every=4, updates_per_cycle=0)
 BASE = MFSConfig(search_decay=0.0, workers=0, run_ahead=0)  # every crash searched
 CONFIGS = {"run_ahead=0": BASE, "run_ahead=2": BASE.replace(run_ahead=2),
            "no window": BASE.replace(search_once_per_window=False)}
