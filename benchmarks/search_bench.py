@@ -14,7 +14,8 @@ E = 256 for one cycle gives ~1,500, mostly of 2 vehicles). Each is searched at t
 t_max 100 under the default options (the paper's), the authors' (n_actions 3, drop_undo) and
 `MFSConfig`'s (`mfsjax.mfs.MFS_SEARCH`: drop_undo, prune_visited), the other vehicles absent or
 frozen (fixed obstacles). Engines, interleaved within each
-round so other load on the machine hurts them alike:
+round so other load on the machine hurts them alike (the per-chunk ones take turns at every
+chunk):
 
 - solve_many: the vectorised frontier (`mfsjax.puzzle.frontier`) over the whole set;
 - generators: `search._solve_generators` over the whole set, the lockstep generator search
@@ -91,9 +92,11 @@ def _key(plan) -> tuple:
 
 
 def engines(tasks: list, options: dict, batches: list[int], alone: int,
-            before: str | None = None) -> dict:
-    """name -> (puzzles timed, run() -> their plans in order); before: an older copy of
-    mfsjax (importable under that name) whose solve_many is timed per chunk too."""
+            before: str | None = None) -> tuple[dict, dict, list]:
+    """The engines timed: name -> (puzzles timed, run() -> their plans in order) over the whole
+    set; name -> solve(part) -> plans, timed per chunk batch; and the chunk batches. before:
+    an older copy of mfsjax (importable under that name) whose solve_many is timed per chunk
+    too."""
     lf = SimConfig().lf()
     search = SearchConfig(t_multi=T_MULTI, t_max=T_MAX, **options)
     cuts = np.cumsum([0] + list(batches))
@@ -102,45 +105,66 @@ def engines(tasks: list, options: dict, batches: list[int], alone: int,
     generators = lambda part: _solve_generators([_parse(i, t) for i, t in enumerate(part)],
                                                 lf, search)
     runs = {"solve_many": (len(tasks), lambda: frontier(tasks)),
-            "generators": (len(tasks), lambda: generators(tasks))}
+            "generators": (len(tasks), lambda: generators(tasks)),
+            "solve alone": (min(alone, len(tasks)), lambda: [
+                solve(pose, target, lf.replace(n_vehicles=len(pose)), T_MULTI, T_MAX,
+                      obstacles=fixed, **options) for pose, target, fixed in tasks[:alone]])}
+    per_chunk = {}
     if chunks:
-        runs["solve_many per chunk"] = (len(tasks), lambda: [
-            plan for part in chunks for plan in frontier(part)])
-        runs["generators per chunk"] = (len(tasks), lambda: [
-            plan for part in chunks for plan in generators(part)])
+        per_chunk = {"solve_many per chunk": frontier, "generators per chunk": generators}
         if before:
             older = importlib.import_module(f"{before}.puzzle.search").solve_many
-            runs["before per chunk"] = (len(tasks), lambda: [
-                plan for part in chunks for plan in older(part, lf, T_MULTI, T_MAX, **options)])
-    runs["solve alone"] = (min(alone, len(tasks)), lambda: [
-        solve(pose, target, lf.replace(n_vehicles=len(pose)), T_MULTI, T_MAX, obstacles=fixed,
-              **options) for pose, target, fixed in tasks[:alone]])
-    return runs
+            per_chunk["before per chunk"] = lambda part: older(part, lf, T_MULTI, T_MAX,
+                                                               **options)
+    return runs, per_chunk, chunks
+
+
+def _per_chunk_round(per_chunk: dict, chunks: list, turn: int) -> dict:
+    """name -> (wall s, CPU s, plans) of one round of the per-chunk engines, which take turns
+    at each chunk (their order rotating), so the machine's drift hurts them alike."""
+    out = {name: [0.0, 0.0, []] for name in per_chunk}
+    names = list(per_chunk)
+    for c, part in enumerate(chunks):
+        for k in range(len(names)):
+            name = names[(k + c + turn) % len(names)]
+            started, started_cpu = time.perf_counter(), time.process_time()
+            plans = per_chunk[name](part)
+            out[name][0] += time.perf_counter() - started
+            out[name][1] += time.process_time() - started_cpu
+            out[name][2] += plans
+    return out
 
 
 def measure(puzzles: list, options: dict, frozen: bool, rounds: int, alone: int,
             batches: list[int], before: str | None = None) -> dict:
     tasks = [(pose, target, others if frozen else None) for pose, target, others in puzzles]
-    runs = engines(tasks, options, batches, alone, before)
-    wall = {name: [] for name in runs}
-    cpu = {name: [] for name in runs}
+    runs, per_chunk, chunks = engines(tasks, options, batches, alone, before)
+    counts = {name: count for name, (count, _) in runs.items()} | dict.fromkeys(per_chunk,
+                                                                                len(tasks))
+    wall = {name: [] for name in counts}
+    cpu = {name: [] for name in counts}
     plans = {}
     loads = [os.getloadavg()[0]]
-    for _ in range(rounds):
+    for turn in range(rounds):
         for name, (count, run) in runs.items():
             started, started_cpu = time.perf_counter(), time.process_time()
             plans[name] = run()
             wall[name].append((time.perf_counter() - started) / count)
             cpu[name].append((time.process_time() - started_cpu) / count)
+        for name, (seconds, cpu_seconds, found) in _per_chunk_round(per_chunk, chunks,
+                                                                    turn).items():
+            plans[name] = found
+            wall[name].append(seconds / len(tasks))
+            cpu[name].append(cpu_seconds / len(tasks))
         loads.append(os.getloadavg()[0])
     reference = [_key(plan) for plan in plans["solve_many"]]
-    same = all([_key(plan) for plan in plans[name]] == reference[:runs[name][0]]
-               for name in runs)
+    same = all([_key(plan) for plan in plans[name]] == reference[:counts[name]]
+               for name in counts)
     row = {"options": options, "neighbours": "frozen" if frozen else "absent",
-           "puzzles": len(tasks), "alone_puzzles": runs["solve alone"][0],
+           "puzzles": len(tasks), "alone_puzzles": counts["solve alone"],
            "success_rate": float(np.mean([plan.success for plan in plans["solve_many"]])),
            "same_plans": same, "load_average": [min(loads), max(loads)]}
-    for name in runs:
+    for name in counts:
         row[name] = {"ms_per_puzzle": 1e3 * min(wall[name]),
                      "cpu_ms_per_puzzle": 1e3 * min(cpu[name]),
                      "puzzles_per_s": 1 / min(wall[name]),
@@ -154,7 +178,8 @@ def table(rows: list[dict]) -> str:
     names = [name for name in rows[0] if isinstance(rows[0][name], dict)
              and "ms_per_puzzle" in rows[0][name]]
     header = ["options", "neighbours", "puzzles", "success"] + [
-        f"{name} ms" for name in names] + ["vs generators", "vs alone", "same plans", "load"]
+        f"{name} ms" for name in names] + (["vs before"] if "before per chunk" in names else [])
+    header += ["vs generators", "vs alone", "same plans", "load"]
     lines = []
     for r in rows:
         label = next(k for k, v in OPTIONS.items() if v == r["options"])
@@ -164,7 +189,8 @@ def table(rows: list[dict]) -> str:
         theirs = "generators per chunk" if "generators per chunk" in r else "generators"
         ratio = lambda other: f"{r[other]['ms_per_puzzle'] / r[ours]['ms_per_puzzle']:.1f}x"
         lines.append([label, r["neighbours"], str(r["puzzles"]), f"{r['success_rate']:.1%}"]
-                     + cells + [ratio(theirs), ratio("solve alone"),
+                     + cells + ([ratio("before per chunk")] if "before per chunk" in r else [])
+                     + [ratio(theirs), ratio("solve alone"),
                                 "yes" if r["same_plans"] else "NO",
                                 "{:.1f}-{:.1f}".format(*r["load_average"])])
     return markdown_table(header, lines)
