@@ -303,8 +303,8 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
         init=jax.jit(lambda keys: constrain(jax.vmap(init_seed)(keys))),
         rollout_chunk=seeded(functools.partial(_rollout_seed, rollout,
                                                train_cfg.steps_per_cycle), in_axes=(0, None)),
-        # vmapped even over one seed: unbatched (`_one_seed`), the buffer's write took 6.7x as
-        # long at E = 1024 on a CPU (0.67 s against 0.10 s, one core)
+        # vmapped even over one seed: unbatched (`_one_seed`), XLA copied the whole buffer
+        # instead of writing it in place (0.67 s against 0.10 s a store at E = 1024, one core)
         store_chunk=carry_jit(jax.vmap(_store_seed), constrain),
         update_k=seeded(functools.partial(_update_seed, sac, train_cfg.updates_per_cycle)),
         evaluate=seeded(lambda actor, naive: evaluate_one(EvalParams(actor, naive)),

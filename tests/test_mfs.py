@@ -23,7 +23,7 @@ from mfsjax.puzzle import Puzzle, SearchConfig, extract_puzzles, solve
 from mfsjax.rollout import TrainCarry, explore_policy
 from mfsjax.sac import SACConfig, buffer_init, make_sac
 from mfsjax.tally import Tally
-from mfsjax.train import EVAL_SEED, TrainConfig, make_trainer, train
+from mfsjax.train import EVAL_SEED, TrainConfig, _store_seed, make_trainer, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
@@ -62,11 +62,12 @@ class NoAgent:
     actor_params: jax.Array  # () unused: the planted rollout's policy has no parameters
 
 
-def planted_cycle(cfg: MFSConfig):
+def planted_cycle(cfg: MFSConfig, store=None):
     """One cycle of one environment from the planted scene under cfg, with the naive policy
-    towards the planted targets. -> carry, the cycle's trajectory (seed axis dropped), tally."""
+    towards the planted targets (with store, one seed's storing function, stored as the cycle
+    ends). -> carry, the cycle's trajectory (seed axis dropped), tally."""
     env = NavigationEnv(HF)
-    rollout = make_mfs(env, to_first_target, cfg, num_envs=1)
+    rollout = make_mfs(env, to_first_target, cfg, num_envs=1, store=store)
     batch = lambda x: jnp.asarray(x)[None, None]
     carry = TrainCarry(  # one seed, one environment
         agent=NoAgent(jnp.zeros(1)),
@@ -76,18 +77,34 @@ def planted_cycle(cfg: MFSConfig):
         env_steps=jnp.zeros(1, jnp.int32))
     carry = carry.replace(explore=rollout.init(carry))
     carry, chunk, tally = run_cycle(rollout, Solver(HF, cfg), carry, 0, jnp.asarray(False),
-                                    None, Tally.zeros(1))
+                                    None, Tally.zeros(1), store=store is not None)
     return carry, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
+
+
+PLANTED_CFG = MFSConfig(keep_crash_transitions=True, overlap_search=False,
+                        search=SearchConfig(), search_decay=0.0)
 
 
 @pytest.fixture(scope="module")
 def planted():
     """One cycle of the planted scene, crash transitions kept, each chunk's puzzles decided
     before the next chunk (the other tests overlap the two)."""
-    carry, chunk, tally = planted_cycle(MFSConfig(
-        keep_crash_transitions=True, overlap_search=False, search=SearchConfig(),
-        search_decay=0.0))
+    carry, chunk, tally = planted_cycle(PLANTED_CFG)
     return carry, carry.explore, chunk, tally
+
+
+def test_a_cycle_stored_as_it_ends_stores_what_its_trajectory_would(planted):
+    """finish_stored leaves the buffer as storing finish's Trajectory does (after the kept
+    crash transitions) and returns that Trajectory less obs, next_obs and sim."""
+    carry, _, chunk, _ = planted
+    seed = lambda tree: jax.tree.map(lambda x: x[0], tree)
+    expected = _store_seed(seed(carry), jax.tree.map(jnp.asarray, chunk)).buffer
+    stored, slim, _ = planted_cycle(PLANTED_CFG, store=_store_seed)
+    jax.tree.map(np.testing.assert_array_equal, seed(stored.buffer), expected)
+    assert int(expected.size) > int(seed(carry.buffer).size) > 0
+    assert slim.transitions.obs is None and slim.transitions.next_obs is None
+    assert slim.sim is None
+    np.testing.assert_array_equal(slim.transitions.reward, chunk.transitions.reward)
 
 
 def test_a_planted_puzzle_is_detected_rewound_solved_and_both_vehicles_arrive(planted):
