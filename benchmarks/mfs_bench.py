@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import write_report
+from benchmarks.sim_bench import git_commit, write_report
 from mfsjax import mfs
 from mfsjax.actors import load_expert
 from mfsjax.sac import SACConfig
@@ -172,6 +172,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
+    commit = git_commit()
     if args.quick:
         args.envs, args.cycles = [1], [3]
     mfs_cfg = mfs.MFSConfig(chunk_steps=args.chunk_steps, workers=args.workers,
@@ -186,7 +187,8 @@ def main(argv=None) -> dict:
     cases = [{"num_envs": r["n_envs"], "actor": "fresh" if r["actor"] == "fresh" else "saved",
               "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio_mean"],
               "target": TARGET_RATIOS.get(r["n_envs"], 1.2)} for r in rows]
-    result = {"meta": {"jax": jax.__version__, "backend": jax.default_backend(),
+    result = {"meta": {"commit": commit, "jax": jax.__version__,
+                       "backend": jax.default_backend(),
                        "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
                        "machine": platform.machine(), "load_average": os.getloadavg(),
                        "mfs_config": mfs_cfg.__dict__, "args": {k: str(v) for k, v in

@@ -39,13 +39,12 @@ import dataclasses
 import importlib
 import os
 import platform
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.sim_bench import write_report
+from benchmarks.sim_bench import git_commit, write_report
 from experiments.tables import markdown_table
 from mfsjax.mfs import MFS_SEARCH
 from mfsjax.puzzle.search import SearchConfig, _parse, _solve_generators, solve, solve_many
@@ -196,14 +195,6 @@ def table(rows: list[dict]) -> str:
     return markdown_table(header, lines)
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=Path(__file__).parent).stdout.strip()
-    except OSError:
-        return ""
-
-
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--puzzles", type=Path, default=None,
@@ -223,7 +214,7 @@ def main(argv=None) -> dict:
                         help="an older copy of mfsjax to import (its solve_many per chunk)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
-    commit = _commit()  # the code timed (others may commit while it runs)
+    commit = git_commit()
     if args.quick:
         args.limit, args.alone, args.rounds = 400, 100, 1
     if args.puzzles is not None:

@@ -22,6 +22,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 from pathlib import Path
 from typing import NamedTuple
@@ -165,6 +166,16 @@ def cost_ratios(rows: list[Row]) -> list[dict]:
                             "over_lf": us / lf if lf else None,
                             "over_no_rays": us / no_rays if no_rays else None})
     return out
+
+
+def git_commit() -> str | None:
+    """The short commit of the code a benchmark times (read at its start: others may commit
+    while it runs); None outside a git checkout."""
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
 
 
 def write_report(path: Path, report: dict) -> None:

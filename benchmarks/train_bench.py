@@ -50,7 +50,6 @@ import argparse
 import importlib.metadata
 import os
 import platform
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -59,7 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import markdown_table, write_report
+from benchmarks.sim_bench import git_commit, markdown_table, write_report
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.tally import Tally
@@ -277,14 +276,6 @@ def versions() -> dict:
         except importlib.metadata.PackageNotFoundError:
             found[name] = None
     return found
-
-
-def git_commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def measure(env_counts, rounds: int, cycles: int, warmup: int, threads: int = 1,
