@@ -4,6 +4,7 @@
     python -m benchmarks.mfs_bench --actor <data_cost run>/sac/actor.msgpack  # and saved
     python -m benchmarks.mfs_bench --envs 1 --cycles 10
     python -m benchmarks.mfs_bench --quick             # E = 1, 3 cycles
+    PYTHONPATH=/tmp/bench python -m benchmarks.mfs_bench --before mfsjax_old  # and an older copy
 
 The paper's settings: 6 vehicles, 128 rays, 10 sub-steps, cycles of 100 HF steps per
 environment, 20 SAC updates of batch 256 on the 128-128 MLP; the search with t_multi 2,
@@ -21,11 +22,15 @@ cycle's work, so single cycles take 1 or 2 episodes' steps. Every crash is searc
 (search_decay 0, the gate's value at the start of training): the most search work per cycle.
 The host transfers are compiled for every batch size before the first cycle
 (`mfs.compile_transfers`), so no measured cycle stops to compile one (a run pays that once).
+With --before PKG (an importable copy of an older mfsjax, every `mfsjax` in it renamed PKG)
+that copy's sac and mfs take their turns too, and each row adds their seconds per cycle and
+the speed-ups.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import platform
 import time
@@ -38,59 +43,69 @@ import numpy as np
 
 from benchmarks.sim_bench import git_commit, write_report
 from mfsjax import mfs
-from mfsjax.actors import load_expert
-from mfsjax.sac import SACConfig
-from mfsjax.sim import SimConfig
-from mfsjax.tally import Tally
-from mfsjax.train import TrainConfig, make_trainer, seed_keys
 
 TARGET_RATIOS = {1: 1.1, 1024: 1.2}  # mfs / sac per cycle at most, by E (others: 1.2)
 DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
 
 
-def cycle_runners(num_envs: int, mfs_cfg: mfs.MFSConfig, actor: Path | None = None):
-    """-> {method: (init, cycle, solver)} for sac and mfs at the paper's settings with E
-    environments; cycle(carry, c, timings) runs training cycle c and blocks. actor: a saved
-actor (`mfsjax.train.train`'s actor.msgpack) both start from instead of a fresh one."""
-    sim_cfg = SimConfig()
-    sac_cfg = SACConfig(buffer_size=max(100_000, 100 * num_envs * sim_cfg.n_vehicles))
+def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
+                  package: str = "mfsjax", prefix: str = ""):
+    """-> {prefix + method: (init, cycle, solver)} for sac and mfs at the paper's settings with
+    E environments and MFSConfig(**mfs_options); cycle(carry, c, timings) runs training cycle c
+    as `train` does and blocks. actor: a saved actor (`mfsjax.train.train`'s actor.msgpack)
+    both start from instead of a fresh one. package: the mfsjax to build them from (an older
+    copy for --before; one from before `MFS.finish_stored` stores after its cycle instead)."""
+    load = lambda name: importlib.import_module(f"{package}.{name}")
+    pkg_mfs, pkg_train = load("mfs"), load("train")
+    sim_cfg = load("sim").SimConfig()
+    sac_cfg = load("sac").SACConfig(
+        buffer_size=max(100_000, 100 * num_envs * sim_cfg.n_vehicles))
+    mfs_cfg = pkg_mfs.MFSConfig(**mfs_options)
+    zeros = load("tally").Tally.zeros
     runners = {}
     for method in ("sac", "mfs"):
-        train_cfg = TrainConfig(method=method, num_envs=num_envs)
-        trainer = make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
-        solver = mfs.Solver(sim_cfg, mfs_cfg) if method == "mfs" else None
+        train_cfg = pkg_train.TrainConfig(method=method, num_envs=num_envs)
+        trainer = pkg_train.make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
+        solver = pkg_mfs.Solver(sim_cfg, mfs_cfg) if method == "mfs" else None
+        stores = getattr(trainer.mfs, "finish_stored", None) is not None
         acting = jnp.asarray(False)  # the actor's own actions
 
-        def cycle(carry, c, timings, trainer=trainer, solver=solver):
-            tally = Tally.zeros(1)
+        def cycle(carry, c, timings, trainer=trainer, solver=solver, stores=stores):
+            tally = zeros(1)
             if trainer.mfs is None:
                 carry, chunk = trainer.rollout_chunk(carry, acting)
+            else:
+                carry, chunk, tally = pkg_mfs.run_cycle(
+                    trainer.mfs, solver, carry, c, acting, None, tally, timings,
+                    **({"store": True} if stores else {}))
+            if not stores:
                 carry = trainer.store_chunk(carry, chunk)
-            else:  # stored as `train` stores it, in the call that ends the cycle
-                carry, chunk, tally = mfs.run_cycle(trainer.mfs, solver, carry, c, acting, None,
-                                                    tally, timings, store=True)
             trainer.cycle_metrics(chunk)
             carry, _ = trainer.update_k(carry)
             jax.block_until_ready(carry)
             return carry, tally
 
         def init(trainer=trainer):
-            carry = trainer.init(seed_keys(TrainConfig()))
+            carry = trainer.init(pkg_train.seed_keys(pkg_train.TrainConfig()))
             if actor is not None:
                 one = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
-                params = jax.tree.map(lambda x: x[None], load_expert(str(actor), one))
+                params = jax.tree.map(lambda x: x[None],
+                                      load("actors").load_expert(str(actor), one))
                 # placed like the trainer's carry, or the first cycle compiles again for it
                 carry = trainer.shard(carry.replace(
                     agent=carry.agent.replace(actor_params=params)))
-            return carry if trainer.mfs is None else mfs.compile_transfers(trainer.mfs, carry)
+            return carry if trainer.mfs is None else pkg_mfs.compile_transfers(trainer.mfs,
+                                                                              carry)
 
-        runners[method] = (init, cycle, solver)
+        runners[prefix + method] = (init, cycle, solver)
     return runners
 
 
-def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
-            quiet: bool, actor: Path | None = None) -> dict:
-    runners = cycle_runners(num_envs, mfs_cfg, actor)
+def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
+            quiet: bool, actor: Path | None = None, before: str | None = None) -> dict:
+    runners = cycle_runners(num_envs, mfs_options, actor)
+    if before:
+        runners |= cycle_runners(num_envs, mfs_options, actor, before, "before_")
     carries = {method: init() for method, (init, _, _) in runners.items()}
     seconds = {method: [] for method in runners}
     per_cycle, timings_all = [], Counter()
@@ -127,6 +142,8 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_cfg: mfs.MFSConfig,
         **{f"{m}_{k}": v for m, d in stats.items() for k, v in d.items()},
         "ratio_median": stats["mfs"]["median_s"] / stats["sac"]["median_s"],
         "ratio_mean": stats["mfs"]["mean_s"] / stats["sac"]["mean_s"],
+        **({f"{m}_speedup": stats[f"before_{m}"]["mean_s"] / stats[m]["mean_s"]
+            for m in ("sac", "mfs")} if before else {}),
         "per_cycle": per_cycle,
         **{f"mfs_{key}_per_cycle": mean(key) for key in (
             "hf_samples", "puzzles_found", "puzzles_solved", "lf_samples", "rewinds", "steps",
@@ -147,7 +164,10 @@ def table(rows: list[dict]) -> str:
             f"{r['mfs_puzzles_found_per_cycle']:>7.1f} {r['mfs_puzzles_solved_per_cycle']:>7.1f} "
             f"{r['mfs_lf_samples_per_cycle']:>9.0f} {r['mfs_steps_per_cycle']:>6.0f} "
             f"{r['mfs_chunks_per_cycle']:>6.1f} {r['mfs_rollout_per_cycle']:>7.3f} "
-            f"{r['mfs_search_per_cycle']:>8.3f}")
+            f"{r['mfs_search_per_cycle']:>8.3f}"
+            + (f"  before: sac {r['before_sac_mean_s']:.3f} ({r['sac_speedup']:.2f}x), mfs "
+               f"{r['before_mfs_mean_s']:.3f} ({r['mfs_speedup']:.2f}x)"
+               if "sac_speedup" in r else ""))
     lines.append(f"(means over the measured cycles; ratio = mfs / sac, target <= "
                  f"{TARGET_RATIOS} by E; hf, found, solved, lf, steps, chunks, roll and search are "
                  f"means per mfs cycle)")
@@ -170,19 +190,23 @@ def main(argv=None) -> dict:
     parser.add_argument("--search-decay", type=float, default=0.0)
     parser.add_argument("--quick", action="store_true", help="E = 1, 3 cycles")
     parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--before", default=None,
+                        help="an older copy of mfsjax to import: its sac and mfs take turns too")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
     commit = git_commit()
     if args.quick:
         args.envs, args.cycles = [1], [3]
-    mfs_cfg = mfs.MFSConfig(chunk_steps=args.chunk_steps, workers=args.workers,
-                            run_ahead=args.run_ahead, overlap_search=args.overlap_search,
-                            search_decay=args.search_decay)
+    mfs_options = dict(chunk_steps=args.chunk_steps, workers=args.workers,
+                       run_ahead=args.run_ahead, overlap_search=args.overlap_search,
+                       search_decay=args.search_decay)
+    mfs_cfg = mfs.MFSConfig(**mfs_options)
     rows = []
     for i, num_envs in enumerate(args.envs):
         cycles = args.cycles[min(i, len(args.cycles) - 1)]
         for actor in (None, args.actor) if args.actor else (None,):
-            rows.append(measure(num_envs, cycles, args.warmup, mfs_cfg, args.quiet, actor))
+            rows.append(measure(num_envs, cycles, args.warmup, mfs_options, args.quiet, actor,
+                                args.before))
     print(table(rows))
     cases = [{"num_envs": r["n_envs"], "actor": "fresh" if r["actor"] == "fresh" else "saved",
               "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio_mean"],
