@@ -141,8 +141,8 @@ def extract_puzzles(flags: PuzzleFlags) -> list[Puzzle]:
     dep = component[row] == ranked[row, slot][:, None]  # (P, n)
     pose = flags.pose.reshape(-1, n, 3)[where]
     target = flags.target.reshape(-1, n, 2)[where]
-    mine = np.cumsum(dep.sum(-1))[:-1]
-    theirs = np.cumsum(n - dep.sum(-1))[:-1]
+    size = dep.sum(-1)
+    mine, theirs = np.cumsum(size)[:-1], np.cumsum(n - size)[:-1]
     envs = flags.found.shape[-1] if flags.found.ndim else 1
     return [Puzzle(env=env, t_start=t_start, t=t, dep=tuple(d.tolist()), pose=p, target=g,
                    others=o)
