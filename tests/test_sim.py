@@ -20,6 +20,7 @@ jit_step = jax.jit(sim.step, static_argnames="cfg")
 jit_lidar = jax.jit(sim.lidar, static_argnames="cfg")
 jit_observe = jax.jit(sim.observe, static_argnames="cfg")
 jit_reset = jax.jit(sim.reset, static_argnames="cfg")
+jit_collisions = jax.jit(sim.collisions, static_argnames="cfg")
 
 
 def scene(poses, targets=None, active=None, cfg=CFG):
@@ -192,6 +193,23 @@ class TestEvents:
         np.testing.assert_allclose(moved.pose[1], state.pose[1])
         assert not info.crashed.any() and moved.active.tolist() == [True, False]
         np.testing.assert_allclose(info.shaping[1], 0.0)
+
+    @settings(max_examples=25, deadline=None)
+    @given(seed=st.integers(0, 2 ** 31 - 1), walls=st.booleans())
+    def test_collisions_are_a_plain_pair_loops(self, seed, walls):
+        rng = np.random.default_rng(seed)
+        cfg = CFG.replace(walls=walls)
+        x, y = (rng.uniform(-2.0, 2.0, (4, 6)).astype(np.float32) for _ in range(2))
+        active = rng.random((4, 6)) < 0.8
+        expected = np.zeros_like(active)
+        for e, i, j in np.ndindex(4, 6, 6):
+            close = (x[e, i] - x[e, j]) ** 2 + (y[e, i] - y[e, j]) ** 2 < (2 * R) ** 2
+            expected[e, i] |= i != j and close and active[e, i] and active[e, j]
+        if walls:
+            wall = cfg.arena_half_size - R
+            expected |= active & ((np.abs(x) > wall) | (np.abs(y) > wall))
+        assert (sim.collisions(x, y, active, cfg, xp=np) == expected).all()
+        assert (np.asarray(jit_collisions(x, y, active, cfg)) == expected).all()
 
     @pytest.mark.parametrize("walls", [False, True])
     def test_arena_edge(self, walls):

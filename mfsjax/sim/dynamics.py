@@ -92,19 +92,15 @@ def _repeat(body, carry, times: int, xp):
 def collisions(x, y, active, cfg: SimConfig, xp=jnp):
     """(..., n) bool: active vehicles whose disc overlaps another active one's (or a wall).
 
-    x, y: (..., n) centres. Pairs are looped over (n is small) so each operation runs over
-    the environments.
+    x, y: (..., n) centres. All n x n pairs at once: under XLA one broadcast beats a loop over
+    the n (n - 1) / 2 pairs, whose stacked columns it transposes back every sub-step.
     """
     n = active.shape[-1]
     limit = (2 * cfg.vehicle_radius) ** 2
-    columns = [xp.zeros_like(active[..., 0]) for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1, n):
-            touch = ((x[..., i] - x[..., j]) ** 2 + (y[..., i] - y[..., j]) ** 2 < limit) & \
-                active[..., i] & active[..., j]
-            columns[i] = columns[i] | touch
-            columns[j] = columns[j] | touch
-    hit = xp.stack(columns, axis=-1)
+    dx, dy = x[..., :, None] - x[..., None, :], y[..., :, None] - y[..., None, :]
+    near = dx * dx + dy * dy < limit
+    pair = active[..., :, None] & active[..., None, :] & ~np.eye(n, dtype=bool)
+    hit = xp.any(near & pair, axis=-1)
     if cfg.walls:
         wall = cfg.arena_half_size - cfg.vehicle_radius
         hit = hit | (active & ((xp.abs(x) > wall) | (xp.abs(y) > wall)))

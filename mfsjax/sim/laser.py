@@ -109,6 +109,9 @@ def observe(state: SimState, cfg: SimConfig, xp=jnp):
     ranges = (xp.full(shape, cfg.laser_range, dtype=local.dtype) if cfg.n_laser == 0
               else _fill_block(lidar(state, cfg, xp), cfg).astype(local.dtype))
     if cfg.observation == "range":
-        return xp.concatenate([local, ranges], axis=-1)
-    block = 1 - ranges / cfg.laser_range
-    return xp.concatenate([local / (2 * cfg.arena_half_size), block], axis=-1)
+        parts = (local, ranges)
+    else:
+        parts = (local / (2 * cfg.arena_half_size), 1 - ranges / cfg.laser_range)
+    # Unfused, XLA evaluates the pieces' producers (the heading's update and its sine and
+    # cosine) once per slot of the concatenation: at 0 rays that was a third of the step.
+    return xp.concatenate(materialise(parts, xp), axis=-1)
