@@ -56,7 +56,7 @@ def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, Ste
     no = xp.zeros_like(state.active)
 
     def substep(carry):
-        x, y, chord_x, chord_y, active, crashed, arrived, moves = carry
+        x, y, chord_x, chord_y, active, crashed, moves = carry
         x = xp.where(active, x + chord_x, x)
         y = xp.where(active, y + chord_y, y)
         moves = moves + active
@@ -64,11 +64,11 @@ def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, Ste
                             sin_turn * chord_x + cos_turn * chord_y)
         crash_now = collisions(x, y, active, cfg, xp)
         reach_now = active & ~crash_now & ((tx - x) ** 2 + (ty - y) ** 2 < cfg.reach_radius ** 2)
-        return (x, y, chord_x, chord_y, active & ~crash_now & ~reach_now, crashed | crash_now,
-                arrived | reach_now, moves)
+        return x, y, chord_x, chord_y, active & ~crash_now & ~reach_now, crashed | crash_now, moves
 
-    carry = (x, y, chord_x, chord_y, state.active, no, no, xp.zeros(no.shape, dtype=x.dtype))
-    x, y, _, _, active, crashed, arrived, moves = _repeat(substep, carry, cfg.substeps, xp)
+    carry = (x, y, chord_x, chord_y, state.active, no, xp.zeros(no.shape, dtype=x.dtype))
+    x, y, _, _, active, crashed, moves = _repeat(substep, carry, cfg.substeps, xp)
+    arrived = state.active & ~active & ~crashed  # every other stop is an arrival
     theta = wrap_angle(theta + moves * 2 * half)
     end_distance = xp.sqrt((tx - x) ** 2 + (ty - y) ** 2)
     shaping = xp.where(state.active, cfg.progress_coef * (start_distance - end_distance), 0.0)

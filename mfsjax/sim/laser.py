@@ -104,14 +104,25 @@ def observe(state: SimState, cfg: SimConfig, xp=jnp):
     repeated; with no rays the block is constant (nothing seen, paper footnote 1), so one
     policy fits every level.
     """
+    metres = cfg.observation == "range"
     local = target_in_vehicle_frame(state, xp)
-    shape = local.shape[:-1] + (cfg.obs_laser_dim,)
-    ranges = (xp.full(shape, cfg.laser_range, dtype=local.dtype) if cfg.n_laser == 0
-              else _fill_block(lidar(state, cfg, xp), cfg).astype(local.dtype))
-    if cfg.observation == "range":
-        parts = (local, ranges)
-    else:
-        parts = (local / (2 * cfg.arena_half_size), 1 - ranges / cfg.laser_range)
-    # Unfused, XLA evaluates the pieces' producers (the heading's update and its sine and
-    # cosine) once per slot of the concatenation: at 0 rays that was a third of the step.
-    return xp.concatenate(materialise(parts, xp), axis=-1)
+    local = materialise(local if metres else local / (2 * cfg.arena_half_size), xp)
+    if cfg.n_laser == 0:
+        return _with_constant_block(local, cfg.laser_range if metres else 0.0,
+                                    cfg.obs_laser_dim, xp)
+    ranges = _fill_block(lidar(state, cfg, xp), cfg).astype(local.dtype)
+    block = materialise(ranges if metres else 1 - ranges / cfg.laser_range, xp)
+    # Both pieces computed before they are joined: unfused, XLA evaluates their producers (the
+    # heading's update and its sine and cosine) once per slot of the concatenation.
+    return xp.concatenate([local, block], axis=-1)
+
+
+def _with_constant_block(local, value: float, width: int, xp):
+    """(..., 2 + width): the two target inputs, then `width` copies of value.
+
+    Chosen slot by slot: XLA's CPU writes a select in one vectorised pass, where it copies a
+    concatenation (or a pad) row by row.
+    """
+    slot = np.arange(2 + width)
+    return xp.where(slot == 0, local[..., :1], xp.where(slot == 1, local[..., 1:],
+                                                        xp.asarray(value, local.dtype)))
