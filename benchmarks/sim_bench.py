@@ -3,27 +3,33 @@ NumPy twin and, when installed, VMAS's navigation scenario on CPU.
 
     python -m benchmarks.sim_bench            # the full grid (a few minutes on 2 cores)
     python -m benchmarks.sim_bench --quick    # a small subset (seconds)
+    PYTHONPATH=/tmp/bench python -m benchmarks.sim_bench --before mfsjax_old  # and an older copy
 
-Each rollout step is naive policy -> step -> observe for every environment. JAX times the warm
-(second) call of one jitted, vmapped, lax.scan-ned rollout, median of --repeats, with
-block_until_ready. NumPy steps one environment at a time, as a plain Python simulator runs; for
-large E it times --numpy-envs of them and scales (its rate per vehicle does not depend on E).
+Each rollout step is naive policy -> step -> observe for every environment. JAX times warm calls
+of one jitted, vmapped, lax.scan-ned rollout, median of --repeats, with block_until_ready.
 VMAS runs its own navigation scenario (holonomic agents, 2 physics sub-steps fixed by the
 scenario, a lidar of the same rays, range and disc radius) with a naive go-to-goal action, on
 --vmas-threads torch threads (default 1: on a shared 2-core machine torch's two OpenMP
-threads were slower than one, and erratic; docs/performance.md). Other load on the machine
-slows every column: the output records the load average.
-Prints tables and writes JSON (default benchmarks/results/sim_bench.json).
-"""
+threads were slower than one, and erratic; docs/performance.md). With --before PKG (an
+importable copy of an older mfsjax, every `mfsjax` in it renamed PKG) that copy's rollout runs
+too. Ours, the older copy's and VMAS's samples are taken in turn, so that the machine's drift
+in speed slows them alike. NumPy then steps one environment at a time, as a plain Python
+simulator runs; for large E it times --numpy-envs of them and scales (its rate per vehicle
+does not depend on E). Other load on the machine slows every column: the output records the
+load average.
+Prints tables and writes JSON (default benchmarks/results/sim_bench.json)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
 import json
 import os
 import platform
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -39,7 +45,7 @@ from mfsjax.sim.timing import (
     episode_costs,
     fidelities,
     initial_states,
-    make_naive_rollout,
+    interleaved_median_seconds,
     median_seconds,
     numpy_episode,
     unbatch,
@@ -63,10 +69,16 @@ def bench_config(fidelity: Fidelity, n_vehicles: int = N_VEHICLES,
                          substeps=fidelity.substeps, obs_laser_dim=slots)
 
 
-def jax_seconds(cfg: sim.SimConfig, n_envs: int, steps: int, repeats: int) -> float:
-    rollout = make_naive_rollout(cfg, steps)
-    states = initial_states(cfg, n_envs)
-    return median_seconds(lambda: jax.block_until_ready(rollout(states)), repeats)
+def jax_run(cfg: sim.SimConfig, n_envs: int, steps: int, package: str = "mfsjax"
+            ) -> Callable[[], object]:
+    """One blocking call of the naive rollout of cfg over n_envs environments, built from
+    `package` (an older copy of mfsjax for --before) on the same scenes."""
+    pkg_sim = importlib.import_module(f"{package}.sim")
+    timing = importlib.import_module(f"{package}.sim.timing")
+    cfg = pkg_sim.SimConfig(**dataclasses.asdict(cfg))
+    rollout = timing.make_naive_rollout(cfg, steps)
+    states = timing.initial_states(cfg, n_envs)
+    return lambda: jax.block_until_ready(rollout(states))
 
 
 def numpy_seconds(cfg: sim.SimConfig, n_envs: int, steps: int, repeats: int) -> float:
@@ -85,10 +97,10 @@ def vmas_available() -> str | None:
     return None
 
 
-def vmas_seconds(n_laser: int, n_envs: int, steps: int, repeats: int, cfg: sim.SimConfig,
-                 threads: int = 1) -> float:
-    """Seconds for `steps` steps of VMAS navigation with the same agents, rays and envs, on
-    `threads` torch CPU threads."""
+def vmas_run(n_laser: int, n_envs: int, steps: int, cfg: sim.SimConfig, threads: int = 1
+             ) -> Callable[[], None]:
+    """`steps` steps of VMAS navigation with the same agents, rays and envs, on `threads`
+    torch CPU threads."""
     import torch
     import vmas
 
@@ -102,15 +114,15 @@ def vmas_seconds(n_laser: int, n_envs: int, steps: int, repeats: int, cfg: sim.S
 
     def run():
         nonlocal observations
-        for _ in range(steps):
-            to_goal = [-obs[:, 4:6] for obs in observations]  # obs[4:6] is pos - goal
-            actions = [v / torch.clamp(torch.linalg.vector_norm(v, dim=-1, keepdim=True), 1e-6)
-                       for v in to_goal]
-            observations, *_ = env.step(actions)
+        with torch.no_grad():
+            for _ in range(steps):
+                to_goal = [-obs[:, 4:6] for obs in observations]  # obs[4:6] is pos - goal
+                actions = [v / torch.clamp(torch.linalg.vector_norm(v, dim=-1, keepdim=True),
+                                           1e-6) for v in to_goal]
+                observations, *_ = env.step(actions)
 
-    with torch.no_grad():
-        run()  # a first warm-up: VMAS allocates on its first steps
-        return median_seconds(run, repeats)
+    run()  # VMAS allocates on its first steps
+    return run
 
 
 class Row(NamedTuple):
@@ -127,27 +139,36 @@ class Row(NamedTuple):
     numpy_envs_timed: int | None
     vmas_vehicle_steps_per_s: float | None
     vmas_us_per_transition: float | None
+    before_vehicle_steps_per_s: float | None = None  # --before's copy, timed in turn with ours
 
 
 def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
+    """Ours, --before's copy and VMAS sampled in turn (so the ratios share the machine's
+    drift); the NumPy loop, far slower, after them."""
     cfg = bench_config(fidelity, matched_obs=args.matched_obs)
     n = cfg.n_vehicles
 
     def rates(seconds, envs, steps):
         return n * envs * steps / seconds, 1e6 * seconds / (envs * steps)
 
-    jax_rate = rates(jax_seconds(cfg, n_envs, args.steps, args.repeats), n_envs, args.steps)
+    runs = {"jax": jax_run(cfg, n_envs, args.steps)}
+    if args.before:
+        runs["before"] = jax_run(cfg, n_envs, args.steps, args.before)
+    if args.vmas and not fidelity.is_lf:
+        runs["vmas"] = vmas_run(fidelity.n_laser, n_envs, args.vmas_steps, cfg,
+                                args.vmas_threads)
+    seconds = dict(zip(runs, interleaved_median_seconds(list(runs.values()), args.repeats)))
+    jax_rate = rates(seconds["jax"], n_envs, args.steps)
+    before_rate = rates(seconds["before"], n_envs, args.steps)[0] if args.before else None
+    vmas_rate = rates(seconds["vmas"], n_envs, args.vmas_steps) if "vmas" in seconds else (
+        None, None)
     numpy_rate, numpy_envs = (None, None), None
     if not args.no_numpy:
         numpy_envs = min(n_envs, args.numpy_envs)
         numpy_rate = rates(numpy_seconds(cfg, numpy_envs, args.numpy_steps, args.repeats),
                            numpy_envs, args.numpy_steps)
-    vmas_rate = (None, None)
-    if args.vmas and not fidelity.is_lf:
-        vmas_rate = rates(vmas_seconds(fidelity.n_laser, n_envs, args.vmas_steps, args.repeats,
-                                       cfg, args.vmas_threads), n_envs, args.vmas_steps)
     return Row(fidelity.n_laser, fidelity.substeps, n_envs, args.steps, *jax_rate, *numpy_rate,
-               numpy_envs, *vmas_rate)
+               numpy_envs, *vmas_rate, before_rate)
 
 
 def cost_ratios(rows: list[Row]) -> list[dict]:
@@ -188,6 +209,8 @@ def write_report(path: Path, report: dict) -> None:
 def throughput_table(rows: list[Row]) -> str:
     header = ["fidelity", "E", "jax veh-steps/s", "jax us/transition", "numpy veh-steps/s",
               "numpy envs timed", "jax/numpy", "vmas veh-steps/s", "jax/vmas"]
+    before = any(r.before_vehicle_steps_per_s is not None for r in rows)
+    header += ["before veh-steps/s", "jax/before"] if before else []
     lines = []
     for r in rows:
         ratio = lambda other: None if other is None else r.jax_vehicle_steps_per_s / other
@@ -196,7 +219,9 @@ def throughput_table(rows: list[Row]) -> str:
                       fmt(r.numpy_vehicle_steps_per_s), fmt(r.numpy_envs_timed, "d"),
                       fmt(ratio(r.numpy_vehicle_steps_per_s), ".0f"),
                       fmt(r.vmas_vehicle_steps_per_s),
-                      fmt(ratio(r.vmas_vehicle_steps_per_s), ".1f")])
+                      fmt(ratio(r.vmas_vehicle_steps_per_s), ".1f")] + ([
+                      fmt(r.before_vehicle_steps_per_s),
+                      fmt(ratio(r.before_vehicle_steps_per_s), ".2f")] if before else []))
     return markdown_table(header, lines)
 
 
@@ -264,6 +289,7 @@ def run(args) -> dict:
                  "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
                  "machine": platform.processor() or platform.machine(),
                  "load_average_at_start": load_at_start, "n_vehicles": N_VEHICLES,
+                 "commit": git_commit(),
                  "args": vars(args),
                  "vmas": vmas_reason or _vmas_version(),
                  "method": "naive policy -> step -> observe per step; jax: warm call, median "
@@ -337,6 +363,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--no-vmas", action="store_true")
     parser.add_argument("--no-fidelity-cost", action="store_true")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    parser.add_argument("--before", default=None,
+                        help="an older mfsjax, copied and renamed to this importable package, "
+                             "timed in turn with ours")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
     defaults = (dict(envs=[1, 64], lasers=[0, 128], steps=20, numpy_envs=2, numpy_steps=20,

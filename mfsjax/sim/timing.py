@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
@@ -80,14 +80,23 @@ def median_seconds(run: Callable[[], object], repeats: int) -> float:
     Calls much shorter than MIN_SAMPLE_SECONDS are repeated within each sample (as timeit's
     autorange does), so that timer and dispatch jitter do not dominate.
     """
-    run()  # the warm-up: under jax it compiles
-    times = [_seconds(run, 1)]
-    calls = max(1, int(MIN_SAMPLE_SECONDS / max(times[0], 1e-9)))
-    if calls > 1:
-        times = []
-    while len(times) < repeats:
-        times.append(_seconds(run, calls))
-    return statistics.median(times)
+    return interleaved_median_seconds([run], repeats)[0]
+
+
+def interleaved_median_seconds(runs: Sequence[Callable[[], object]], repeats: int
+                               ) -> list[float]:
+    """median_seconds of each run, their samples taken in turn so that a shared machine's
+    drift in speed slows them alike."""
+    for run in runs:
+        run()  # the warm-up: under jax it compiles
+    first = [_seconds(run, 1) for run in runs]
+    calls = [max(1, int(MIN_SAMPLE_SECONDS / max(t, 1e-9))) for t in first]
+    times = [[t] if c == 1 else [] for t, c in zip(first, calls)]
+    for _ in range(repeats):
+        for run, c, samples in zip(runs, calls, times):
+            if len(samples) < repeats:
+                samples.append(_seconds(run, c))
+    return [statistics.median(samples) for samples in times]
 
 
 def _seconds(run: Callable[[], object], calls: int) -> float:
