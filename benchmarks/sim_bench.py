@@ -292,9 +292,10 @@ def run(args) -> dict:
                  "commit": git_commit(),
                  "args": vars(args),
                  "vmas": vmas_reason or _vmas_version(),
-                 "method": "naive policy -> step -> observe per step; jax: warm call, median "
-                           "of repeats; numpy: envs one at a time, numpy_envs_timed of E timed "
-                           "and scaled; vmas: navigation scenario on CPU, its 2 sub-steps, "
+                 "method": "naive policy -> step -> observe per step; jax: warm calls, median "
+                           "of repeats, sampled in turn with --before's and vmas's; numpy: envs "
+                           "one at a time, numpy_envs_timed of E timed and scaled; vmas: "
+                           "navigation scenario on CPU, its 2 sub-steps, "
                            f"{args.vmas_threads} torch thread(s)"},
         "throughput": [r._asdict() for r in rows],
         "cost_ratios": cost_ratios(rows),
