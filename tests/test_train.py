@@ -15,9 +15,10 @@ from hydra.errors import ConfigCompositionException
 
 from experiments import train as experiments_train
 from experiments.conf import register
-from mfsjax.sac import SACConfig
+from mfsjax.rollout import EpochOutputs
+from mfsjax.sac import SACConfig, UpdateMetrics
 from mfsjax.sim import SimConfig
-from mfsjax.train import TrainConfig, make_trainer, seed_keys, train
+from mfsjax.train import TrainConfig, make_trainer, raise_if_nonfinite_epoch, seed_keys, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20)
@@ -151,7 +152,26 @@ def test_resume_refuses_another_configuration(trainer, reference):
               progress=False, trainer=trainer)
 
 
-def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer):
+def use_host_loop(monkeypatch):
+    """Method sac without its run_epoch: train runs the host loop (one call per piece and
+    cycle, as mfs and expert do) of the trainer's pieces."""
+    from mfsjax import train as train_module
+    from mfsjax.rollout import sac_explorer
+    monkeypatch.setitem(train_module.EXPLORERS, "sac", lambda trainer, train_cfg, *_: sac_explorer(
+        trainer.rollout_chunk, train_cfg.steps_per_cycle * train_cfg.num_envs))
+
+
+# the device epoch compiles anew for every trainer whose pieces are replaced (about 10 s each):
+# the fast tier runs the host loop, and test_a_device_epochs_flags_are_reported_as_the_host_
+# loop_reports_them checks the device epoch's report of its flags
+LOOPS = ["host", pytest.param("device", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("loop", LOOPS)
+def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer, loop, monkeypatch):
+    if loop == "host":
+        use_host_loop(monkeypatch)
+
     def store_nan(carry, chunk):
         transitions = chunk.transitions._replace(reward=chunk.transitions.reward * jnp.nan)
         return trainer.store_chunk(carry, chunk._replace(transitions=transitions))
@@ -159,9 +179,15 @@ def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer):
         train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer._replace(store_chunk=store_nan))
 
 
-def test_nonfinite_action_is_not_stored_and_stops_the_run_with_its_cycle(trainer):
-    """Seed index 1's actions in cycle 1 made NaN inside the device epoch: the run stops at
-    the epoch's end naming that cycle and seed; a rollout flagged non-finite is not stored."""
+@pytest.mark.parametrize("loop", LOOPS)
+def test_nonfinite_action_is_not_stored_and_stops_the_run_with_its_cycle(trainer, loop,
+                                                                          monkeypatch):
+    """Seed index 1's actions in cycle 1 made NaN (in the device epoch: inside it): the run
+    stops (at the epoch's end) naming that cycle and seed; a rollout flagged non-finite is not
+    stored."""
+    if loop == "host":
+        use_host_loop(monkeypatch)
+
     def rollout_nan(carry, uniform):
         bad = (carry.env_steps == TRAIN.steps_per_cycle) & (jnp.arange(TRAIN.seeds) == 1)
         carry, chunk = trainer.rollout_chunk(carry, uniform)
@@ -179,13 +205,50 @@ def test_nonfinite_action_is_not_stored_and_stops_the_run_with_its_cycle(trainer
     assert np.asarray(stored.buffer.position).tolist() == [rows, 0]
 
 
+def epoch_outputs(finite, update_finite=None, warm=None):
+    """Host EpochOutputs of C cycles and S seeds: action flags finite (C, S), update flags
+    update_finite (C, S, K) (None: no updates), warm (C,); update i of a cycle is step i."""
+    finite = np.asarray(finite)
+    if update_finite is None:
+        return EpochOutputs(finite=finite, cycle_metrics=None, warm=np.ones(len(finite), bool),
+                            update_metrics=None)
+    update_finite = np.asarray(update_finite)
+    zeros = np.zeros(update_finite.shape, np.float32)
+    steps = np.broadcast_to(np.arange(update_finite.shape[-1]), update_finite.shape)
+    metrics = UpdateMetrics(critic_loss=np.where(update_finite, zeros, np.nan),
+                            actor_loss=zeros, temperature_loss=zeros, temperature=zeros,
+                            entropy=zeros, q=zeros, finite=update_finite, update=steps)
+    return EpochOutputs(finite=finite, cycle_metrics=None, warm=np.asarray(warm),
+                        update_metrics=metrics)
+
+
+def test_a_device_epochs_flags_are_reported_as_the_host_loop_reports_them():
+    """raise_if_nonfinite_epoch: cycle by cycle, a cycle's actions before its updates, cycles
+    counted from first_cycle, update flags of cycles without updates (not warm) ignored."""
+    ok = np.ones((3, 2), bool)
+    raise_if_nonfinite_epoch(epoch_outputs(ok), 0)
+    raise_if_nonfinite_epoch(epoch_outputs(ok, np.ones((3, 2, 4), bool), [True] * 3), 0)
+    actions = ok.copy()
+    actions[2, 1] = False
+    with pytest.raises(FloatingPointError, match=r"non-finite action in the rollout of cycle 8 "
+                       r"\(seed index 1\); its transitions were not stored"):
+        raise_if_nonfinite_epoch(epoch_outputs(actions), 6)
+    updates = np.ones((3, 2, 4), bool)
+    updates[0, 0, 1] = False  # not warm: skipped, its flags mean nothing
+    updates[1, 1, 3] = False
+    with pytest.raises(FloatingPointError, match=r"update step 3 \(cycle 7, seed index 1\)"):
+        raise_if_nonfinite_epoch(epoch_outputs(ok, updates, [False, True, True]), 6)
+    with pytest.raises(FloatingPointError, match=r"update step 3 \(cycle 7, seed index 1\)"):
+        raise_if_nonfinite_epoch(epoch_outputs(actions, updates, [False, True, True]), 6)
+    actions[1, 0] = False  # the same cycle as the update: its actions come first
+    with pytest.raises(FloatingPointError, match=r"rollout of cycle 7 \(seed index 0\)"):
+        raise_if_nonfinite_epoch(epoch_outputs(actions, updates, [False, True, True]), 6)
+
+
 def test_the_device_epoch_equals_the_host_loop_of_cycles(trainer, reference, monkeypatch):
     """Method sac without its run_epoch (the host loop mfs and expert use, one call per piece
     and cycle) trains to the same bits as the device epoch."""
-    from mfsjax import train as train_module
-    from mfsjax.rollout import sac_explorer
-    monkeypatch.setitem(train_module.EXPLORERS, "sac", lambda trainer, train_cfg, *_: sac_explorer(
-        trainer.rollout_chunk, train_cfg.steps_per_cycle * train_cfg.num_envs))
+    use_host_loop(monkeypatch)
     results, carry, _ = reference
     looped, carry_looped = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer)
     assert looped["scores"] == results["scores"]
