@@ -2,6 +2,7 @@
 against counts derived from the puzzles the host saw and a second, serial search; evaluation
 without plans against a plain stepping loop; the expert's actions; determinism; no recompiles."""
 
+import functools
 import subprocess
 import sys
 from pathlib import Path
@@ -62,22 +63,28 @@ class NoAgent:
     actor_params: jax.Array  # () unused: the planted rollout's policy has no parameters
 
 
-def planted_cycle(cfg: MFSConfig, store=None):
+@functools.cache
+def planted_rollout(cfg: MFSConfig):
+    """The MFS rollout of one environment of the planted scene under cfg, with one seed's
+    storing as a cycle ends; cached, so that the planted cycles of a cfg share its programs."""
+    return make_mfs(NavigationEnv(HF), to_first_target, cfg, num_envs=1, store=_store_seed)
+
+
+def planted_cycle(cfg: MFSConfig, store: bool = False):
     """One cycle of one environment from the planted scene under cfg, with the naive policy
-    towards the planted targets (with store, one seed's storing function, stored as the cycle
-    ends). -> carry, the cycle's trajectory (seed axis dropped), tally."""
-    env = NavigationEnv(HF)
-    rollout = make_mfs(env, to_first_target, cfg, num_envs=1, store=store)
+    towards the planted targets (with store, stored as the cycle ends). -> carry, the cycle's
+    trajectory (seed axis dropped), tally."""
+    env, rollout = NavigationEnv(HF), planted_rollout(cfg)
     batch = lambda x: jnp.asarray(x)[None, None]
-    carry = TrainCarry(  # one seed, one environment
+    carry = TrainCarry(  # one seed, one environment; t int32 as the rollout returns it
         agent=NoAgent(jnp.zeros(1)),
         buffer=jax.tree.map(lambda x: x[None], buffer_init(100, env.obs_dim, 2)),
-        env_state=EnvState(sim=jax.tree.map(batch, PLANT), t=batch(0)),
+        env_state=EnvState(sim=jax.tree.map(batch, PLANT), t=jnp.zeros((1, 1), jnp.int32)),
         obs=batch(sim.observe(PLANT, HF)), key=jax.random.PRNGKey(0)[None],
         env_steps=jnp.zeros(1, jnp.int32))
     carry = carry.replace(explore=rollout.init(carry))
     carry, chunk, tally = run_cycle(rollout, Solver(HF, cfg), carry, 0, jnp.asarray(False),
-                                    None, Tally.zeros(1), store=store is not None)
+                                    None, Tally.zeros(1), store=store)
     return carry, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
 
 
@@ -99,7 +106,7 @@ def test_a_cycle_stored_as_it_ends_stores_what_its_trajectory_would(planted):
     carry, _, chunk, _ = planted
     seed = lambda tree: jax.tree.map(lambda x: x[0], tree)
     expected = _store_seed(seed(carry), jax.tree.map(jnp.asarray, chunk)).buffer
-    stored, slim, _ = planted_cycle(PLANTED_CFG, store=_store_seed)
+    stored, slim, _ = planted_cycle(PLANTED_CFG, store=True)
     jax.tree.map(np.testing.assert_array_equal, seed(stored.buffer), expected)
     assert int(expected.size) > int(seed(carry.buffer).size) > 0
     assert slim.transitions.obs is None and slim.transitions.next_obs is None
