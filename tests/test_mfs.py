@@ -223,7 +223,9 @@ def test_evaluation_never_uses_plans(reference, trainer):
     step = jax.jit(lambda actor, key, state, obs: env.step(key, state,
                                                            sac.act_mean(actor, obs))[:3])
     for s in range(TRAIN.seeds):
-        actor = jax.tree.map(lambda x: x[s], carry.agent.actor_params)
+        # on the host: an actor on the trainer's mesh would put the first step's outputs there,
+        # and the second step would compile again for them
+        actor = jax.tree.map(lambda x: np.asarray(x)[s], carry.agent.actor_params)
         scores = []
         for j, key in enumerate(episodes[1:]):
             obs, state = env.reset(key)
