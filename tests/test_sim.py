@@ -398,3 +398,24 @@ def test_the_vectorised_arctan2_is_numpys_to_float32_rounding():
     np.testing.assert_allclose(got, np.arctan2(y.astype(np.float64), x.astype(np.float64)),
                                rtol=0, atol=3e-7)
     assert arctan2(np.float64(1.0), np.float64(-1.0), np) == math.atan2(1.0, -1.0)
+
+
+def test_interleaved_timings_take_their_samples_in_turn(monkeypatch):
+    """Each run's median over its own samples, the runs called in turn (warm-ups first); a
+    fake clock that only the runs advance makes the medians exact."""
+    from mfsjax.sim import timing
+    clock, calls = [0.0], []
+
+    def run(name, seconds):
+        def call():
+            calls.append(name)
+            clock[0] += seconds
+        return call
+
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: clock[0])
+    medians = timing.interleaved_median_seconds([run("a", 0.2), run("b", 0.3)], repeats=3)
+    assert medians == pytest.approx([0.2, 0.3])
+    assert calls == ["a", "b"] * 4  # warm-ups, then 3 samples each taking turns
+    clock[0], calls[:] = 0.0, []
+    assert timing.median_seconds(run("c", 0.01), repeats=2) == pytest.approx(0.01)
+    assert calls == ["c"] * (2 + 2 * 10)  # warm-up, a first call, then 2 samples of 10 calls

@@ -104,6 +104,8 @@ def observe(state: SimState, cfg: SimConfig, xp=jnp):
     repeated; with no rays the block is constant (nothing seen, paper footnote 1), so one
     policy fits every level.
     """
+    # Each piece is computed before the observation is assembled: fused into the assembly, XLA
+    # evaluates its producers (the heading's update and its sine and cosine) once per slot.
     metres = cfg.observation == "range"
     local = target_in_vehicle_frame(state, xp)
     local = materialise(local if metres else local / (2 * cfg.arena_half_size), xp)
@@ -112,8 +114,6 @@ def observe(state: SimState, cfg: SimConfig, xp=jnp):
                                     cfg.obs_laser_dim, xp)
     ranges = _fill_block(lidar(state, cfg, xp), cfg).astype(local.dtype)
     block = materialise(ranges if metres else 1 - ranges / cfg.laser_range, xp)
-    # Both pieces computed before they are joined: unfused, XLA evaluates their producers (the
-    # heading's update and its sine and cosine) once per slot of the concatenation.
     return xp.concatenate([local, block], axis=-1)
 
 
