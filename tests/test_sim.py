@@ -196,7 +196,7 @@ class TestEvents:
 
     @settings(max_examples=25, deadline=None)
     @given(seed=st.integers(0, 2 ** 31 - 1), walls=st.booleans())
-    def test_collisions_are_a_plain_pair_loops(self, seed, walls):
+    def test_collisions_match_a_plain_pair_loop(self, seed, walls):
         rng = np.random.default_rng(seed)
         cfg = CFG.replace(walls=walls)
         x, y = (rng.uniform(-2.0, 2.0, (4, 6)).astype(np.float32) for _ in range(2))
