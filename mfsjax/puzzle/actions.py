@@ -63,7 +63,7 @@ def _situation(x, y, cfg: SimConfig):
     8 band + 4 inside + 2 behind + right, the row of `_priors` and `_queue_table`."""
     rho, across = cfg.turning_radius, np.abs(y)
     return ((across < cfg.reach_radius / 2) * 8 + (x * x + (across - rho) ** 2 < rho * rho) * 4
-            + (x < 0) * 2 + (y < 0))
+            + (x < 0.0) * 2 + (y < 0.0))
 
 
 @functools.cache

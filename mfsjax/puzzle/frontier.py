@@ -13,6 +13,11 @@ children per search; one more may be the dropped undo child), so a node of 6 veh
 46,656 combined actions costs no more than one of 2 vehicles with 36. The arithmetic is that
 of `mfsjax.puzzle.lf`, element by element, so each search takes the same steps as
 `search._search` alone.
+
+A round's arrays hold a few hundred rows, so a NumPy call's overhead, not its arithmetic, sets
+its cost: rows are gathered with `take` (a quarter of the cost of fancy indexing), booleans
+counted with `count_nonzero`, and the constants a round compares against are arrays of the
+operands' dtype (a Python int beside a float array costs twice the operation).
 """
 
 from __future__ import annotations
@@ -116,9 +121,11 @@ def state_keys(owner, pose, active, cell_size) -> list[bytes]:
     `owner` (G,), one bytes string each: two are equal exactly when the search, the active
     flags and the active vehicles' cells are (a parked vehicle's cell reads 0).
     cell_size: (3,) the grid's (metres, metres, radians)."""
+    count, n = active.shape
     cell = np.floor(pose / cell_size).astype(np.int64)
-    rows = np.concatenate([owner[:, None], active, np.where(active[..., None], cell, 0)
-                           .reshape(len(owner), -1)], axis=1).astype(np.int64, copy=False)
+    cell *= active[..., None]
+    rows = np.empty((count, 1 + 4 * n), np.int64)
+    rows[:, 0], rows[:, 1:n + 1], rows[:, n + 1:] = owner, active, cell.reshape(count, -1)
     return rows.view(np.dtype((np.void, rows.shape[1] * 8))).ravel().tolist()
 
 
@@ -144,6 +151,8 @@ class _Setup:
         self.steps = self.arcs.shape[-1]
         # (2, S, 6): sub-steps first, so the reductions over them run on whole rows
         self.sweeps = np.ascontiguousarray(self.arcs[:2].transpose(0, 2, 1))
+        self.turns = self.arcs[2].ravel()  # action a's heading change at sub-step i: a S + i
+        self.last_step = np.array(self.steps - 1)
         self.threshold = (2 * cfg.vehicle_radius + search.margin) ** 2
         self.reach = (cfg.reach_radius - search.margin) ** 2
         grid = search.visited_grid
@@ -165,9 +174,9 @@ class _Setup:
             self.obstacles[owner_o, slot_o] = np.concatenate([p[2] for p in puzzles])
 
         self.columns = np.arange(length)
+        self.no_column = np.array(-1)
         self.inverse = np.asarray(INVERSE)
         self.place_value = actions ** np.arange(width)  # a combined action's code: sum p_i A^i
-        self.action_columns = np.arange(actions)
         self.sub_steps = np.arange(self.steps)[:, None, None]
         # (width + 1, width, L): the queue position of each slot's action in each child
         self.by_slot = np.ascontiguousarray(self.positions.transpose(0, 2, 1))
@@ -243,13 +252,13 @@ def _round(setup: _Setup, state: _Searches, run):
     ids = state.stack[run, top[run]]
     fresh = ~nodes.expanded[ids]
     deep = fresh & (nodes.depth[ids] >= setup.max_depth)
-    if deep.any():  # a node at the horizon has no children: back to its parent
+    if np.count_nonzero(deep):  # a node at the horizon has no children: back to its parent
         top[run[deep]] -= 1
         status[run[deep & (top[run] < 0)]] = FAILED
         run = run[status[run] == RUNNING]
         ids = state.stack[run, top[run]]
         fresh = ~nodes.expanded[ids]
-    if fresh.any():
+    if np.count_nonzero(fresh):
         _expand(setup, state, ids[fresh])
     go = _choose(setup, state, run, ids)
     if go[0].size:
@@ -264,7 +273,7 @@ def _choose(setup: _Setup, state: _Searches, run, ids):
     nodes, top, status = state.nodes, state.top, state.status
     cursor, undo = nodes.cursor[ids], nodes.undo[ids]
     columns = setup.columns
-    open_ = ~nodes.crash[ids] & (columns >= cursor[:, None]) & (columns != undo[:, None])
+    open_ = ~nodes.crash.take(ids, 0) & (columns >= cursor[:, None]) & (columns != undo[:, None])
     has = open_.any(1)
     column = open_.argmax(1)
     stop = np.where(has, column + 1, setup.counts[nodes.k[ids]])
@@ -285,20 +294,20 @@ def _expand(setup: _Setup, state: _Searches, ids):
     """Fill the expansion of nodes `ids`: their active vehicles' rows (queue, end pose,
     arrival of each action), the crash flags of their first children, their undo column."""
     nodes = state.nodes
-    active = nodes.active[ids]
+    active = nodes.active.take(ids, 0)
     k = active.sum(1)
-    node_r, vehicle = np.nonzero(active)  # node-major, vehicles ascending
-    row_start = np.cumsum(k) - k
+    node_r, vehicle = active.nonzero()  # node-major, vehicles ascending
+    row_start = np.add.accumulate(k) - k
     slot = np.arange(len(vehicle)) - row_start[node_r]
     parent = ids[node_r]
     owner, start = nodes.owner[parent], nodes.pose[parent, vehicle]  # (V,), (V, 3)
     queue, x, y, presence, arrived, end = _trajectories(setup, start, setup.target[owner, vehicle])
-    crash = setup.beyond[k]
+    crash = setup.beyond.take(k, 0)
     wall = _solo_crashes(setup, start, owner, x, y, presence)
     if wall is not None:
         chosen = setup.by_slot[k[node_r], slot]  # (V, L) each row's queue position per child
         crash |= np.logical_or.reduceat(wall[np.arange(len(wall))[:, None], chosen], row_start)
-    if setup.width > 1 and k.max() > 1:
+    if setup.width > 1:
         _add_pair_crashes(setup, crash, k, row_start, start, x, y, presence)
     nodes.k[ids], nodes.crash[ids], nodes.expanded[ids] = k, crash, True
     if setup.search.drop_undo:
@@ -318,18 +327,19 @@ def _trajectories(setup: _Setup, start, aim):
     c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
     dx, dy = aim[:, 0] - start[:, 0], aim[:, 1] - start[:, 1]
     queue = queues_in_frame(dx * c + dy * s, dy * c - dx * s, setup.cfg, setup.actions)
-    ahead, side = setup.sweeps[:, :, queue]  # (S, V, A) each
+    ahead, side = setup.sweeps.take(queue, 2)  # (S, V, A) each
     c, s = c[:, None], s[:, None]
     x = start[:, 0, None] + ahead * c - side * s
     y = start[:, 1, None] + ahead * s + side * c
     near_aim = (aim[:, 0, None] - x) ** 2 + (aim[:, 1, None] - y) ** 2 < setup.reach
-    arrived = near_aim.any(0)
-    last = np.where(arrived, near_aim.argmax(0), setup.steps - 1)  # (V, A) sub-step it stops
+    arrived = np.logical_or.reduce(near_aim, 0)
+    last = np.where(arrived, near_aim.argmax(0), setup.last_step)  # (V, A) sub-step it stops
     presence = setup.sub_steps <= last
-    v = np.arange(len(start))[:, None]
+    at_last = last * queue.size + np.arange(queue.size).reshape(queue.shape)  # into (S, V, A)
     end = np.empty(queue.shape + (3,))
-    end[..., 0], end[..., 1] = x[last, v, setup.action_columns], y[last, v, setup.action_columns]
-    end[..., 2] = dynamics.wrap_angle(start[:, 2, None] + setup.arcs[2][queue, last])
+    end[..., 0], end[..., 1] = x.take(at_last), y.take(at_last)
+    end[..., 2] = dynamics.wrap_angle(start[:, 2, None]
+                                      + setup.turns.take(queue * setup.steps + last))
     return queue, x, y, presence, arrived, end
 
 
@@ -357,23 +367,25 @@ def _solo_crashes(setup: _Setup, start, owner, x, y, presence):
 def _add_pair_crashes(setup: _Setup, crash, k, row_start, start, x, y, presence):
     """Flag in crash (N, L) the children where a pair of the node's vehicles meets (only the
     pairs that start within reach of each other are checked)."""
-    node_p, pair = np.nonzero(setup.pair_valid[k])  # node-major
+    node_p, pair = setup.pair_valid.take(k, 0).nonzero()  # node-major
+    if not node_p.size:
+        return
     k_p, base = k[node_p], row_start[node_p]
     ri, rj = base + setup.first[k_p, pair], base + setup.second[k_p, pair]
-    gap = start[ri, :2] - start[rj, :2]
-    near = np.flatnonzero((gap * gap).sum(1) < setup.pair_reach)
+    gap = start.take(ri, 0)[:, :2] - start.take(rj, 0)[:, :2]
+    near = (np.add.reduce(gap * gap, 1) < setup.pair_reach).nonzero()[0]
     if not near.size:
         return
     if near.size < len(ri):
         node_p, pair, k_p, ri, rj = node_p[near], pair[near], k_p[near], ri[near], rj[near]
-    dx = x[:, ri, :, None] - x[:, rj, None, :]  # (S, P, A, A)
-    dy = y[:, ri, :, None] - y[:, rj, None, :]
-    both = presence[:, ri, :, None] & presence[:, rj, None, :]
-    meets = np.any((dx * dx + dy * dy < setup.threshold) & both, axis=0)  # (P, A, A)
+    dx = x.take(ri, 1)[..., None] - x.take(rj, 1)[:, :, None]  # (S, P, A, A)
+    dy = y.take(ri, 1)[..., None] - y.take(rj, 1)[:, :, None]
+    both = presence.take(ri, 1)[..., None] & presence.take(rj, 1)[:, :, None]
+    meets = np.logical_or.reduce((dx * dx + dy * dy < setup.threshold) & both, 0)  # (P, A, A)
     hits = meets.reshape(len(ri), -1)[np.arange(len(ri))[:, None], setup.pair_code[k_p, pair]]
     new_node = np.ones(len(node_p), dtype=bool)  # each node's first checked pair
     np.not_equal(node_p[1:], node_p[:-1], out=new_node[1:])
-    first = np.flatnonzero(new_node)
+    first = new_node.nonzero()[0]
     crash[node_p[first]] |= np.logical_or.reduceat(hits, first)
 
 
@@ -381,10 +393,11 @@ def _undo_columns(setup: _Setup, nodes, ids, parent, vehicle, queue, k, slot, ro
     """(N,): the column of the child that exactly retraces each node's move (every vehicle
     takes its parent action's inverse), -1 where there is none (roots, or beyond `length`)."""
     match = queue == setup.inverse[nodes.action[parent, vehicle], None]
-    found = np.logical_and.reduceat(match.any(1), row_start)
+    found = np.logical_and.reduceat(np.logical_or.reduce(match, 1), row_start)
     code = np.add.reduceat(match.argmax(1) * setup.place_value[slot], row_start)
-    code = np.where(found, code, 0)
-    return np.where(found & (nodes.depth[ids] > 0), setup.rank[setup.rank_start[k] + code], -1)
+    code *= found
+    return np.where(found & (nodes.depth[ids] > 0), setup.rank[setup.rank_start[k] + code],
+                    setup.no_column)
 
 
 def _push(setup: _Setup, state: _Searches, run, ids, column):
@@ -392,12 +405,13 @@ def _push(setup: _Setup, state: _Searches, run, ids, column):
     not where its state was visited before)."""
     nodes, rows = state.nodes, state.rows
     k = nodes.k[ids]
-    which, slot = np.nonzero(setup.slot_valid[k])
+    which, slot = setup.slot_valid.take(k, 0).nonzero()
     r = nodes.row[ids][which] + slot
     p = setup.positions[k[which], column[which], slot]
     vehicle = rows.vehicle[r]
-    pose, active = nodes.pose[ids], nodes.active[ids]
-    action = np.full(active.shape, -1)
+    pose, active = nodes.pose.take(ids, 0), nodes.active.take(ids, 0)
+    action = np.empty(active.shape, np.int64)
+    action.fill(-1)
     pose[which, vehicle] = rows.end[r, p]
     active[which, vehicle] = ~rows.arrived[r, p]
     action[which, vehicle] = rows.queue[r, p]
@@ -411,7 +425,7 @@ def _push(setup: _Setup, state: _Searches, run, ids, column):
     nodes.depth[new], nodes.owner[new] = depth, run
     state.top[run] += 1
     state.stack[run, state.top[run]] = np.arange(new.start, new.stop)
-    state.status[run[~active.any(1)]] = SOLVED
+    state.status[run[~np.logical_or.reduce(active, 1)]] = SOLVED
 
 
 def _unvisited(setup: _Setup, visited: set, run, pose, active) -> np.ndarray:
