@@ -142,12 +142,18 @@ def extract_puzzles(flags: PuzzleFlags) -> list[Puzzle]:
     pose = flags.pose.reshape(-1, n, 3)[where]
     target = flags.target.reshape(-1, n, 2)[where]
     size = dep.sum(-1)
-    mine, theirs = np.cumsum(size)[:-1], np.cumsum(n - size)[:-1]
+    mine, theirs = _bounds(size), _bounds(n - size)
     envs = flags.found.shape[-1] if flags.found.ndim else 1
-    return [Puzzle(env=env, t_start=t_start, t=t, dep=tuple(d.tolist()), pose=p, target=g,
-                   others=o)
-            for env, t_start, t, d, p, g, o in zip(
+    vehicles, dep_pose, dep_target = np.nonzero(dep)[1], pose[dep], target[dep]
+    others = pose[~dep][:, :2]
+    return [Puzzle(env=env, t_start=t_start, t=t, dep=tuple(vehicles[a:b].tolist()),
+                   pose=dep_pose[a:b], target=dep_target[a:b], others=others[c:d])
+            for env, t_start, t, (a, b), (c, d) in zip(
                 (where % envs).tolist(), flags.t_start.reshape(-1)[where].tolist(),
-                flags.t.reshape(-1)[where].tolist(), np.split(np.nonzero(dep)[1], mine),
-                np.split(pose[dep], mine), np.split(target[dep], mine),
-                np.split(pose[~dep][:, :2], theirs))]
+                flags.t.reshape(-1)[where].tolist(), mine, theirs)]
+
+
+def _bounds(sizes: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of consecutive segments of these sizes (slices are cheaper than np.split)."""
+    stop = np.cumsum(sizes)
+    return list(zip((stop - sizes).tolist(), stop.tolist()))
