@@ -25,8 +25,8 @@ from mfsjax.validation import checker
 
 _check = checker("SearchConfig")
 # below this many puzzles the generators are faster: a frontier round costs a fixed ~200 NumPy
-# calls (docs/performance.md, the batched search)
-FRONTIER_MIN = 3
+# calls, so one puzzle alone runs cheaper as a generator
+FRONTIER_MIN = 2
 _NO_OBSTACLES = np.zeros((0, 2))
 
 
