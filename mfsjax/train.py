@@ -291,16 +291,17 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
     # the MFS functions constrain their carry like the others (`sharding` is set below)
     mfs_rollout = _make_mfs(train_cfg, env, sac, mfs_cfg,
                             lambda carry: jax.lax.with_sharding_constraint(carry, sharding))
-    init_seed = functools.partial(_init_seed, env, sac, sac_cfg, num_envs, mfs_rollout)
-    abstract = jax.eval_shape(jax.vmap(init_seed), jax.ShapeDtypeStruct((train_cfg.seeds, 2),
-                                                                         jnp.uint32))
+    # traced once: the shapes give the sharding, and `init` below calls the same jitted function
+    init_seeds = jax.jit(jax.vmap(functools.partial(_init_seed, env, sac, sac_cfg, num_envs,
+                                                    mfs_rollout)))
+    abstract = init_seeds.eval_shape(jax.ShapeDtypeStruct((train_cfg.seeds, 2), jnp.uint32))
     sharding = carry_sharding(abstract, mesh)
     constrain = lambda carry: jax.lax.with_sharding_constraint(carry, sharding)
     seeded = functools.partial(_seeded, constrain, seed_axis)
     episodes = num_envs * n * train_cfg.steps_per_cycle / sim_cfg.max_steps
     return Trainer(
         sac=sac, env=env,
-        init=jax.jit(lambda keys: constrain(jax.vmap(init_seed)(keys))),
+        init=jax.jit(lambda keys: constrain(init_seeds(keys))),
         rollout_chunk=seeded(functools.partial(_rollout_seed, rollout,
                                                train_cfg.steps_per_cycle), in_axes=(0, None)),
         # vmapped even over one seed: unbatched (`_one_seed`), XLA copied the whole buffer
