@@ -31,8 +31,10 @@ SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
 SAC_CFG = SACConfig(hidden=(16,), batch_size=32, buffer_size=2000, warmup_steps=20)
 TRAIN = TrainConfig(method="mfs", seeds=2, cycles=4, eval_every=2, steps_per_cycle=20,
                     updates_per_cycle=4, eval_episodes=2, num_envs=3, checkpoint_every=0)
-# every crash searched (no gate): the planted test covers the default, no overlap
-MFS_CFG = MFSConfig(overlap_search=True, search_decay=0.0, search=SearchConfig())  # paper's
+# every crash searched (no gate), environments up to two episodes ahead: the planted test
+# covers the default, no overlap
+MFS_CFG = MFSConfig(overlap_search=True, search_decay=0.0, run_ahead=2,
+                    search=SearchConfig())  # paper's
 
 # the planted puzzle: two vehicles whose straight paths cross the origin at the same time
 T_PLANT = 40
@@ -191,12 +193,16 @@ def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
                 found[s], solved[s], lf[s] = found[s] + 1, solved[s] + plan.success, \
                     lf[s] + plan.lf_steps
     assert found.sum() > 0 and solved.sum() > 0  # the run has puzzles to count
-    # environments that ran ahead into later episodes: their steps so far
+    # environments that ran ahead into later episodes (at most run_ahead): their steps so far
     episode, t = np.asarray(carry.explore.episode), np.asarray(carry.env_state.t)
+    assert (episode <= TRAIN.cycles - 1 + MFS_CFG.run_ahead).all()
     ahead = np.where(episode >= TRAIN.cycles, (episode - TRAIN.cycles) * SIM.max_steps + t,
                      0).sum(axis=1)
+    assert ahead.sum() > 0  # some environment ran ahead
     hf += ahead
+    assert np.asarray(carry.env_steps).tolist() == [TRAIN.cycles * SIM.max_steps] * TRAIN.seeds
     assert results["final_hf_samples_per_seed"] == (stored + hf).tolist()
+    assert results["hf_samples"][-1] == pytest.approx(np.mean(stored + hf))
     assert results["final_lf_samples_per_seed"] == lf.tolist()
     assert results["final_puzzles_found_per_seed"] == found.tolist()
     assert results["final_puzzles_solved_per_seed"] == solved.tolist()

@@ -1,9 +1,10 @@
 """MFS options against what the host saw: every rewind the rollout was told to make is recorded
 (environment, episode, crash step t, t_start), and the counts and windows follow from it.
 
-- run_ahead 0 and 2: each cycle stores exactly one episode of every environment, and the HF
-  count is the stored steps + the rewound (re-simulated) ones + those run ahead into later
-  episodes; with 0 none are, with 2 some are, at most two episodes ahead.
+- run_ahead 0: each cycle stores exactly one episode of every environment, and the HF count is
+  the stored steps + the rewound (re-simulated) ones, none run ahead into later episodes
+  (test_mfs's run checks the count with run_ahead 2, where some are, at most two episodes
+  ahead).
 - search_once_per_window=False: crashes inside a rewound window (at steps <= the rewound
   crash's, in the same episode) start searches; with True none does, and the two runs are the
   same up to the first such crash, so it happens in the True run too.
@@ -23,8 +24,7 @@ from tests.test_mfs import SAC_CFG, SIM
 # need no learning, and no update compiles
 TRAIN = test_mfs.TRAIN.replace(cycles=8, eval_every=4, updates_per_cycle=0)
 BASE = MFSConfig(search_decay=0.0, workers=0, run_ahead=0)  # every crash searched
-CONFIGS = {"run_ahead=0": BASE, "run_ahead=2": BASE.replace(run_ahead=2),
-           "no window": BASE.replace(search_once_per_window=False)}
+CONFIGS = {"run_ahead=0": BASE, "no window": BASE.replace(search_once_per_window=False)}
 
 
 class Run:
@@ -82,26 +82,17 @@ def runs():
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_each_cycle_stores_its_episodes_and_every_hf_step_is_counted(runs, name):
     run = runs[name]
-    run_ahead = CONFIGS[name].run_ahead
     stored = TRAIN.cycles * TRAIN.num_envs * SIM.max_steps  # per seed
     assert np.asarray(run.carry.buffer.size).tolist() == [stored * SIM.n_vehicles] * TRAIN.seeds
     assert np.asarray(run.carry.env_steps).tolist() == [TRAIN.cycles * SIM.max_steps] * 2
-    # the episode each environment works on, and its step there: past the last cycle's episode
-    # (cycles - 1), the steps run ahead
-    episode = np.asarray(run.carry.explore.episode)
-    t = np.asarray(run.carry.env_state.t)
-    assert (episode <= TRAIN.cycles - 1 + run_ahead).all()
-    ahead = np.where(episode >= TRAIN.cycles, (episode - TRAIN.cycles) * SIM.max_steps + t,
-                     0).sum(axis=1)
+    # every environment waits at the end of the last cycle's episode (cycles - 1): none ran
+    # ahead
+    assert (np.asarray(run.carry.explore.episode) == TRAIN.cycles - 1).all()
+    assert (np.asarray(run.carry.env_state.t) == SIM.max_steps).all()
     rewound = run.rewound_steps()
     assert rewound.sum() > 0  # the run rewinds
-    if run_ahead == 0:
-        assert ahead.sum() == 0 and (episode == TRAIN.cycles - 1).all()
-        assert (t == SIM.max_steps).all()  # every environment waits at its episode's end
-    if run_ahead == 2:
-        assert ahead.sum() > 0  # some environment ran ahead
-    assert run.results["final_hf_samples_per_seed"] == (stored + rewound + ahead).tolist()
-    assert run.results["hf_samples"][-1] == pytest.approx(np.mean(stored + rewound + ahead))
+    assert run.results["final_hf_samples_per_seed"] == (stored + rewound).tolist()
+    assert run.results["hf_samples"][-1] == pytest.approx(np.mean(stored + rewound))
 
 
 def test_without_the_window_crashes_inside_a_rewound_window_start_searches(runs):
