@@ -72,10 +72,11 @@ def planted_rollout(cfg: MFSConfig):
     return make_mfs(NavigationEnv(HF), to_first_target, cfg, num_envs=1, store=_store_seed)
 
 
-def planted_cycle(cfg: MFSConfig, store: bool = False):
+def planted_cycle(cfg: MFSConfig, store: bool = False, search: SearchConfig | None = None):
     """One cycle of one environment from the planted scene under cfg, with the naive policy
-    towards the planted targets (with store, stored as the cycle ends). -> carry, the cycle's
-    trajectory (seed axis dropped), tally."""
+    towards the planted targets (with store, stored as the cycle ends; search: the host's
+    search instead of cfg.search, whose horizon sizes the rollout's plans). -> carry, the
+    cycle's trajectory (seed axis dropped), tally."""
     env, rollout = NavigationEnv(HF), planted_rollout(cfg)
     batch = lambda x: jnp.asarray(x)[None, None]
     carry = TrainCarry(  # one seed, one environment; t int32 as the rollout returns it
@@ -85,8 +86,9 @@ def planted_cycle(cfg: MFSConfig, store: bool = False):
         obs=batch(sim.observe(PLANT, HF)), key=jax.random.PRNGKey(0)[None],
         env_steps=jnp.zeros(1, jnp.int32))
     carry = carry.replace(explore=rollout.init(carry))
-    carry, chunk, tally = run_cycle(rollout, Solver(HF, cfg), carry, 0, jnp.asarray(False),
-                                    None, Tally.zeros(1), store=store)
+    solver = Solver(HF, cfg if search is None else cfg.replace(search=search))
+    carry, chunk, tally = run_cycle(rollout, solver, carry, 0, jnp.asarray(False), None,
+                                    Tally.zeros(1), store=store)
     return carry, jax.tree.map(lambda x: np.asarray(x)[0], chunk), tally
 
 
@@ -153,9 +155,16 @@ def test_hf_and_lf_counts_of_the_planted_puzzle_are_exact(planted):
     assert (rewards[-1] < HF.r_crash + 1).all() and (rewards[:-1] > -1).all()
 
 
+@functools.cache
+def mfs_trainer():
+    """The trainer of this module's run; cached, so that test_mfs_authors' and
+    test_mfs_options' runs of these shapes share its compiled evaluation."""
+    return make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=MFS_CFG)
+
+
 @pytest.fixture(scope="module")
 def trainer():
-    return make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=MFS_CFG)
+    return mfs_trainer()
 
 
 @pytest.fixture(scope="module")

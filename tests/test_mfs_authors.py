@@ -16,7 +16,17 @@ from mfsjax.mfs import MFSConfig, Solver, run_cycle
 from mfsjax.puzzle import SearchConfig, solve
 from mfsjax.tally import Tally
 from mfsjax.train import TrainConfig, make_trainer, seed_keys, train
-from tests.test_mfs import HF, PLANT, SAC_CFG, SIM, T_PLANT, TRAIN, naive_hf_run, planted_cycle
+from tests.test_mfs import (
+    HF,
+    PLANT,
+    SAC_CFG,
+    SIM,
+    T_PLANT,
+    TRAIN,
+    mfs_trainer,
+    naive_hf_run,
+    planted_cycle,
+)
 
 SIM2 = sim.SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20,
                       arena_half_size=1.0)  # no walls, a small arena: crashes are frequent
@@ -109,11 +119,15 @@ def test_the_reaches_gate_fades_with_arrivals_not_cycles():
     assert found == 0 and gated == crash_steps > 0
 
 
+# the host's search for the failed-search tests: t_max 2, one child, no plan can reach the
+# targets, so every search fails; their rollouts keep test_mfs's planted search (and so its
+# plan buffer and compiled rollout)
+FAILING = SearchConfig(t_max=2)
+
+
 def test_retry_goes_one_step_back_and_its_mark_is_spent_once():
-    # t_max 2: one child, no plan can reach the targets, so every search fails
-    cfg = MFSConfig(failed_search="retry", search=SearchConfig(t_max=2), search_decay=0.0,
-                    workers=0)
-    carry, chunk, tally = planted_cycle(cfg)
+    cfg = MFSConfig(failed_search="retry", search=SearchConfig(), search_decay=0.0, workers=0)
+    carry, chunk, tally = planted_cycle(cfg, search=FAILING)
     states, crash = naive_hf_run(PLANT, T_PLANT)
     assert crash == 8
     assert tally.puzzles_solved[0] == 0 and tally.rewinds[0] == 0
@@ -128,8 +142,8 @@ def test_retry_goes_one_step_back_and_its_mark_is_spent_once():
 
 
 def test_stand_keeps_the_failed_search_crash_without_a_step_back():
-    cfg = MFSConfig(search=SearchConfig(t_max=2), search_decay=0.0, workers=0)
-    _, chunk, tally = planted_cycle(cfg)
+    cfg = MFSConfig(search=SearchConfig(), search_decay=0.0, workers=0)
+    _, chunk, tally = planted_cycle(cfg, search=FAILING)
     assert tally.retries[0] == 0 and tally.hf_samples[0] == T_PLANT
     assert chunk.crashed[8, 0].all()
 
@@ -179,9 +193,11 @@ GATED = MFSConfig(search_decay=3.0, search_window="start", failed_search="retry"
 
 
 def test_a_gated_authors_run_resumes_exactly(tmp_path):
-    """test_mfs's run (its SAC programs come from the session's compilation cache) under the
-    authors' options."""
-    trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=GATED)
+    """test_mfs's run (its SAC programs come from the session's compilation cache, its
+    evaluation from test_mfs's trainer) under the authors' options."""
+    like = mfs_trainer()  # the SAC side is the same: reuse its compiled evaluation
+    trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=GATED)._replace(
+        evaluate=like.evaluate, cycle_metrics=like.cycle_metrics)
     whole, carry = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer, mfs_cfg=GATED)
     assert whole["puzzles_gated_out"][-1] > 0 and whole["puzzles_found"][-1] > 0
     train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False,

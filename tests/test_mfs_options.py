@@ -28,11 +28,11 @@ CONFIGS = {"run_ahead=0": BASE, "no window": BASE.replace(search_once_per_window
 
 
 class Run:
-    def __init__(self, cfg: MFSConfig, like=None):
-        trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=cfg)
-        if like is not None:  # the SAC side is the same: reuse its compiled functions
-            trainer = trainer._replace(**{name: getattr(like, name) for name in (
-                "evaluate", "cycle_metrics", "store_chunk")})
+    def __init__(self, cfg: MFSConfig):
+        # the SAC side is test_mfs's: reuse its compiled functions of the policy and trajectory
+        like = test_mfs.mfs_trainer()
+        trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=cfg)._replace(
+            evaluate=like.evaluate, cycle_metrics=like.cycle_metrics)
         self.trainer = trainer
         self.records = []  # per resolve: (episode, t, t_start, decided, rewound) (S, E) each
         resolve = trainer.mfs.resolve
@@ -73,10 +73,7 @@ class Run:
 
 @pytest.fixture(scope="module")
 def runs():
-    runs = {}
-    for name, cfg in CONFIGS.items():
-        runs[name] = Run(cfg, like=runs["run_ahead=0"].trainer if runs else None)
-    return runs
+    return {name: Run(cfg) for name, cfg in CONFIGS.items()}
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
