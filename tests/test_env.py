@@ -17,7 +17,7 @@ reset = jax.jit(ENV.reset)
 
 def at(pose, target):
     cfg = ENV.cfg
-    return ENV.reset(jax.random.PRNGKey(0))[1].replace(sim=sim.make_state(pose, target, cfg))
+    return reset(jax.random.PRNGKey(0))[1].replace(sim=sim.make_state(pose, target, cfg))
 
 
 def test_reset_shapes_and_determinism():
@@ -96,7 +96,7 @@ def test_time_limit_truncates_without_terminating():
 
 def test_vmapped_rollout_is_finite():
     keys = jax.random.split(jax.random.PRNGKey(5), 4)
-    obs, state = jax.vmap(ENV.reset)(keys)
+    obs, state = jax.jit(jax.vmap(ENV.reset))(keys)
 
     def body(carry, key):
         obs, state = carry
