@@ -186,18 +186,19 @@ def test_the_solver_passes_the_other_vehicles_only_when_frozen():
     assert absent.lf_steps == alone.lf_steps and frozen.lf_steps > alone.lf_steps
 
 
+# run_ahead as test_mfs's run (it is no authors' option): the carry has its shapes, so that
+# its compiled SAC update serves this run
 GATED = MFSConfig(search_decay=3.0, search_window="start", failed_search="retry",
                   lf_neighbours="frozen", open_loop_plans=True,
                   search=SearchConfig(n_actions=3, drop_undo=True),
-                  workers=0)
+                  workers=0, run_ahead=2)
 
 
 def test_a_gated_authors_run_resumes_exactly(tmp_path):
-    """test_mfs's run (its SAC programs come from the session's compilation cache, its
-    evaluation from test_mfs's trainer) under the authors' options."""
-    like = mfs_trainer()  # the SAC side is the same: reuse its compiled evaluation
+    """test_mfs's run (its SAC side from test_mfs's trainer) under the authors' options."""
+    like = mfs_trainer()  # the SAC side is the same: reuse its compiled functions
     trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=GATED)._replace(
-        evaluate=like.evaluate, cycle_metrics=like.cycle_metrics)
+        evaluate=like.evaluate, cycle_metrics=like.cycle_metrics, update_k=like.update_k)
     whole, carry = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer, mfs_cfg=GATED)
     assert whole["puzzles_gated_out"][-1] > 0 and whole["puzzles_found"][-1] > 0
     train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False,
