@@ -18,7 +18,10 @@ mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device 
 and where its time went. Prints a table and writes JSON (default
 benchmarks/results/mfs_bench.json, its `cases` one {num_envs, actor, sac_s, mfs_s, ratio}
 each). The mean is the measure at E > 1: an environment that runs ahead does part of the next
-cycle's work, so single cycles take 1 or 2 episodes' steps. Every crash is searched
+cycle's work, so single cycles take 1 or 2 episodes' steps. A cycle is not the same data for
+the two methods: sac simulates 100 HF steps per environment, mfs more (a rewind simulates the
+steps after t_start again, and the paper's data cost counts them), so each row also gives the
+ratio per HF sample simulated (`ratio_per_hf_sample`). Every crash is searched
 (search_decay 0, the gate's value at the start of training): the most search work per cycle.
 The host transfers are compiled for every batch size before the first cycle
 (`mfs.compile_transfers`), so no measured cycle stops to compile one (a run pays that once).
@@ -43,6 +46,7 @@ import numpy as np
 
 from benchmarks.sim_bench import git_commit, write_report
 from mfsjax import mfs
+from mfsjax.sim import SimConfig
 
 TARGET_RATIOS = {1: 1.1, 1024: 1.2}  # mfs / sac per cycle at most, by E (others: 1.2)
 DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
@@ -142,6 +146,8 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
         **{f"{m}_{k}": v for m, d in stats.items() for k, v in d.items()},
         "ratio_median": stats["mfs"]["median_s"] / stats["sac"]["median_s"],
         "ratio_mean": stats["mfs"]["mean_s"] / stats["sac"]["mean_s"],
+        "ratio_per_hf_sample": (stats["mfs"]["mean_s"] / mean("hf_samples"))
+        / (stats["sac"]["mean_s"] / (SimConfig().max_steps * num_envs)),  # a cycle: an episode
         **({f"{m}_speedup": stats[f"before_{m}"]["mean_s"] / stats[m]["mean_s"]
             for m in ("sac", "mfs")} if before else {}),
         "per_cycle": per_cycle,
@@ -153,14 +159,15 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
 
 def table(rows: list[dict]) -> str:
     head = (f"{'E':>5} {'actor':>7} {'sac s/cycle':>12} {'mfs s/cycle':>12} {'ratio':>6} "
-            f"{'hf/cycle':>9} {'found':>7} {'solved':>7} {'lf/cycle':>9} {'steps':>6} "
-            f"{'chunks':>6} {'roll s':>7} {'search s':>8}")
+            f"{'per HF':>6} {'hf/cycle':>9} {'found':>7} {'solved':>7} {'lf/cycle':>9} "
+            f"{'steps':>6} {'chunks':>6} {'roll s':>7} {'search s':>8}")
     lines = [head]
     for r in rows:
         lines.append(
             f"{r['n_envs']:>5} {'fresh' if r['actor'] == 'fresh' else 'saved':>7} "
             f"{r['sac_mean_s']:>12.3f} {r['mfs_mean_s']:>12.3f} "
-            f"{r['ratio_mean']:>6.2f} {r['mfs_hf_samples_per_cycle']:>9.0f} "
+            f"{r['ratio_mean']:>6.2f} {r['ratio_per_hf_sample']:>6.2f} "
+            f"{r['mfs_hf_samples_per_cycle']:>9.0f} "
             f"{r['mfs_puzzles_found_per_cycle']:>7.1f} {r['mfs_puzzles_solved_per_cycle']:>7.1f} "
             f"{r['mfs_lf_samples_per_cycle']:>9.0f} {r['mfs_steps_per_cycle']:>6.0f} "
             f"{r['mfs_chunks_per_cycle']:>6.1f} {r['mfs_rollout_per_cycle']:>7.3f} "
@@ -168,9 +175,9 @@ def table(rows: list[dict]) -> str:
             + (f"  before: sac {r['before_sac_mean_s']:.3f} ({r['sac_speedup']:.2f}x), mfs "
                f"{r['before_mfs_mean_s']:.3f} ({r['mfs_speedup']:.2f}x)"
                if "sac_speedup" in r else ""))
-    lines.append(f"(means over the measured cycles; ratio = mfs / sac, target <= "
-                 f"{TARGET_RATIOS} by E; hf, found, solved, lf, steps, chunks, roll and search are "
-                 f"means per mfs cycle)")
+    lines.append(f"(means over the measured cycles; ratio = mfs / sac per cycle, target <= "
+                 f"{TARGET_RATIOS} by E; per HF: the ratio per HF sample simulated; hf, found, "
+                 f"solved, lf, steps, chunks, roll and search are means per mfs cycle)")
     return "\n".join(lines)
 
 
@@ -210,6 +217,7 @@ def main(argv=None) -> dict:
     print(table(rows))
     cases = [{"num_envs": r["n_envs"], "actor": "fresh" if r["actor"] == "fresh" else "saved",
               "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio_mean"],
+              "ratio_per_hf_sample": r["ratio_per_hf_sample"],
               "target": TARGET_RATIOS.get(r["n_envs"], 1.2)} for r in rows]
     result = {"meta": {"commit": commit, "jax": jax.__version__,
                        "backend": jax.default_backend(),
