@@ -46,7 +46,7 @@ import numpy as np
 
 from benchmarks.sim_bench import git_commit, write_report
 from mfsjax import mfs
-from mfsjax.sim import SimConfig
+from mfsjax.train import TrainConfig
 
 TARGET_RATIOS = {1: 1.1, 1024: 1.2}  # mfs / sac per cycle at most, by E (others: 1.2)
 DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
@@ -147,7 +147,7 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
         "ratio_median": stats["mfs"]["median_s"] / stats["sac"]["median_s"],
         "ratio_mean": stats["mfs"]["mean_s"] / stats["sac"]["mean_s"],
         "ratio_per_hf_sample": (stats["mfs"]["mean_s"] / mean("hf_samples"))
-        / (stats["sac"]["mean_s"] / (SimConfig().max_steps * num_envs)),  # a cycle: an episode
+        / (stats["sac"]["mean_s"] / (TrainConfig().steps_per_cycle * num_envs)),  # sac's
         **({f"{m}_speedup": stats[f"before_{m}"]["mean_s"] / stats[m]["mean_s"]
             for m in ("sac", "mfs")} if before else {}),
         "per_cycle": per_cycle,
