@@ -33,6 +33,9 @@ def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anc
     """
     n = points.shape[0]
     keys = jax.random.split(key, n)
+    # A constant `placed` (as in reset) would make XLA fold the first point's search over a
+    # broadcast of all E scenes' candidates: seconds of compile time at E in the thousands.
+    placed = jax.lax.optimization_barrier(placed)
     for i in range(n):
         others = placed & (jnp.arange(n) != i)
         spot = _free_spot(keys[i], points, others, min_dist, cfg,
