@@ -1,6 +1,7 @@
 """The simulator against analytic cases, a plain per-ray NumPy loop and its NumPy twin."""
 
 import math
+import re
 from functools import partial
 
 import chex
@@ -304,6 +305,17 @@ class TestScenes:
         np.testing.assert_array_equal(many(keys, points, placed), expected)
         assert not np.array_equal(expected[~placed], points[~placed])
         np.testing.assert_array_equal(expected[placed], points[placed])
+
+    def test_batched_reset_compiles_no_constant_that_grows_with_the_scenes(self):
+        """Folded into constants, the first point's search would cost seconds of compile time
+        at E in the thousands; the compiled program's constants stay smaller than E."""
+        num = 64
+        keys = jax.random.split(jax.random.PRNGKey(0), num)
+        batched = jax.jit(jax.vmap(sim.reset, in_axes=(0, None)), static_argnums=1)
+        text = batched.lower(keys, CFG.replace(n_vehicles=4)).compile().as_text()
+        shapes = re.findall(r"\[([\d,]*)\]\{[^}]*\} constant\(", text)
+        assert shapes, "no constants found: the HLO text format changed"
+        assert max(math.prod(int(d) for d in s.split(",") if d) for s in shapes) < num
 
     def test_crossing_paths_interfere(self):
         cfg = CFG.replace(n_vehicles=4)
