@@ -33,16 +33,17 @@ def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anc
     """
     n = points.shape[0]
     keys = jax.random.split(key, n)
-    # A constant `placed` (as in reset) would make XLA fold the first point's search over a
-    # broadcast of all E scenes' candidates: seconds of compile time at E in the thousands.
-    placed = jax.lax.optimization_barrier(placed)
-    for i in range(n):
+
+    # a loop, not n copies of the search: each copy cost XLA ~0.4 s of compile time, and a
+    # constant `placed` (as in reset) let it fold the first point's search over all E scenes
+    def place(i, carry):
+        points, placed = carry
         others = placed & (jnp.arange(n) != i)
         spot = _free_spot(keys[i], points, others, min_dist, cfg,
                           None if anchor is None else anchor[i], anchor_dist)
-        points = points.at[i].set(jnp.where(placed[i], points[i], spot))
-        placed = placed.at[i].set(True)
-    return points
+        return points.at[i].set(jnp.where(placed[i], points[i], spot)), placed.at[i].set(True)
+
+    return jax.lax.fori_loop(0, n, place, (points, placed))[0]
 
 
 def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=None,
