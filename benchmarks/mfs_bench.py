@@ -4,6 +4,7 @@
     python -m benchmarks.mfs_bench --actor <data_cost run>/sac/actor.msgpack  # and saved
     python -m benchmarks.mfs_bench --envs 1 --cycles 10
     python -m benchmarks.mfs_bench --quick             # E = 1, 3 cycles
+    python -m benchmarks.mfs_bench --whole-run --cycles 100 20  # whole runs under the gate
     PYTHONPATH=/tmp/bench python -m benchmarks.mfs_bench --before mfsjax_old  # and an older copy
 
 The paper's settings: 6 vehicles, 128 rays, 10 sub-steps, cycles of 100 HF steps per
@@ -23,6 +24,10 @@ the two methods: sac simulates 100 HF steps per environment, mfs more (a rewind 
 steps after t_start again, and the paper's data cost counts them), so each row also gives the
 ratio per HF sample simulated (`ratio_per_hf_sample`). Every crash is searched
 (search_decay 0, the gate's value at the start of training): the most search work per cycle.
+With --whole-run, each E's cycles are instead one whole run of that many under MFSConfig's
+search gate (p = exp(-search_decay * cycle / cycles), as `train` runs it), measured from its
+first cycle on carries initialised again after the warm-up: what a training run with the
+defaults costs per cycle on average.
 The host transfers are compiled for every batch size before the first cycle
 (`mfs.compile_transfers`), so no measured cycle stops to compile one (a run pays that once).
 With --before PKG (an importable copy of an older mfsjax, every `mfsjax` in it renamed PKG)
@@ -53,12 +58,13 @@ DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
 
 
 def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
-                  package: str = "mfsjax", prefix: str = ""):
+                  package: str = "mfsjax", prefix: str = "", run_cycles: int | None = None):
     """-> {prefix + method: (init, cycle, solver)} for sac and mfs at the paper's settings with
     E environments and MFSConfig(**mfs_options); cycle(carry, c, timings) runs training cycle c
     as `train` does and blocks. actor: a saved actor (`mfsjax.train.train`'s actor.msgpack)
     both start from instead of a fresh one. package: the mfsjax to build them from (an older
-    copy for --before; one from before `MFS.finish_stored` stores after its cycle instead)."""
+    copy for --before; one from before `MFS.finish_stored` stores after its cycle instead).
+    run_cycles: the run's length the search gate fades over (default TrainConfig's 1000)."""
     load = lambda name: importlib.import_module(f"{package}.{name}")
     pkg_mfs, pkg_train = load("mfs"), load("train")
     sim_cfg = load("sim").SimConfig()
@@ -68,7 +74,8 @@ def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
     zeros = load("tally").Tally.zeros
     runners = {}
     for method in ("sac", "mfs"):
-        train_cfg = pkg_train.TrainConfig(method=method, num_envs=num_envs)
+        train_cfg = pkg_train.TrainConfig(method=method, num_envs=num_envs,
+                                          **({"cycles": run_cycles} if run_cycles else {}))
         trainer = pkg_train.make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
         solver = pkg_mfs.Solver(sim_cfg, mfs_cfg) if method == "mfs" else None
         stores = getattr(trainer.mfs, "finish_stored", None) is not None
@@ -106,35 +113,42 @@ def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
 
 
 def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
-            quiet: bool, actor: Path | None = None, before: str | None = None) -> dict:
-    runners = cycle_runners(num_envs, mfs_options, actor)
+            quiet: bool, actor: Path | None = None, before: str | None = None,
+            whole_run: bool = False) -> dict:
+    """Warm-up cycles, then `cycles` measured ones, every method in turn. whole_run: the
+    measured cycles are a whole run of that many (the gate fades over them as over a
+    training run), from carries initialised again after the warm-up."""
+    run_cycles = cycles if whole_run else None
+    runners = cycle_runners(num_envs, mfs_options, actor, run_cycles=run_cycles)
     if before:
-        runners |= cycle_runners(num_envs, mfs_options, actor, before, "before_")
+        runners |= cycle_runners(num_envs, mfs_options, actor, before, "before_", run_cycles)
     carries = {method: init() for method, (init, _, _) in runners.items()}
     seconds = {method: [] for method in runners}
-    per_cycle, timings_all = [], Counter()
-    total = warmup + cycles
-    for c in range(total):
+    per_cycle = []
+    for c in range(warmup):
+        for method, (_, cycle, _) in runners.items():
+            carries[method], _ = cycle(carries[method], c, Counter())
+        if not quiet:
+            print(f"  E={num_envs} cycle {c} (warm-up)", flush=True)
+    if whole_run:
+        carries = {method: init() for method, (init, _, _) in runners.items()}
+    first = 0 if whole_run else warmup
+    for c in range(first, first + cycles):
         for method, (_, cycle, _) in runners.items():
             timings = Counter()
             started = time.perf_counter()
             carries[method], tally = cycle(carries[method], c, timings)
-            elapsed = time.perf_counter() - started
-            if c < warmup:
-                continue
-            seconds[method].append(elapsed)
+            seconds[method].append(time.perf_counter() - started)
             if method == "mfs":
-                timings_all.update(timings)
                 per_cycle.append({
-                    "seconds": elapsed, "hf_samples": int(tally.hf_samples[0]),
+                    "seconds": seconds[method][-1], "hf_samples": int(tally.hf_samples[0]),
                     "puzzles_found": int(tally.puzzles_found[0]),
                     "puzzles_solved": int(tally.puzzles_solved[0]),
                     "lf_samples": int(tally.lf_samples[0]), "rewinds": int(tally.rewinds[0]),
                     **{k: float(v) for k, v in timings.items()}})
         if not quiet:
-            print(f"  E={num_envs} cycle {c}{' (warm-up)' if c < warmup else ''}: "
-                  + ", ".join(f"{m} {s[-1]:.3f} s" for m, s in seconds.items() if s
-                              and c >= warmup), flush=True)
+            print(f"  E={num_envs} cycle {c}: "
+                  + ", ".join(f"{m} {s[-1]:.3f} s" for m, s in seconds.items()), flush=True)
     for _, _, solver in runners.values():
         if solver:
             solver.close()
@@ -142,7 +156,7 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
                       "cycles_s": s} for method, s in seconds.items()}
     mean = lambda key: float(np.mean([row.get(key, 0.0) for row in per_cycle]))
     return {
-        "n_envs": num_envs, "actor": str(actor) if actor else "fresh",
+        "n_envs": num_envs, "actor": str(actor) if actor else "fresh", "whole_run": whole_run,
         **{f"{m}_{k}": v for m, d in stats.items() for k, v in d.items()},
         "ratio_median": stats["mfs"]["median_s"] / stats["sac"]["median_s"],
         "ratio_mean": stats["mfs"]["mean_s"] / stats["sac"]["mean_s"],
@@ -194,7 +208,12 @@ def main(argv=None) -> dict:
                         default=mfs.MFSConfig.overlap_search)
     parser.add_argument("--actor", type=Path, default=None,
                         help="a saved actor.msgpack: each E also starts both methods from it")
-    parser.add_argument("--search-decay", type=float, default=0.0)
+    parser.add_argument("--search-decay", type=float, default=None,
+                        help="the search gate (default 0, every crash searched; with "
+                             f"--whole-run MFSConfig's {mfs.MFSConfig.search_decay})")
+    parser.add_argument("--whole-run", action="store_true",
+                        help="each E's --cycles are one whole run under the search gate, "
+                             "measured from its first cycle")
     parser.add_argument("--quick", action="store_true", help="E = 1, 3 cycles")
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument("--before", default=None,
@@ -203,7 +222,9 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     commit = git_commit()
     if args.quick:
-        args.envs, args.cycles = [1], [3]
+        args.envs, args.cycles = [1], [10 if args.whole_run else 3]
+    if args.search_decay is None:
+        args.search_decay = mfs.MFSConfig.search_decay if args.whole_run else 0.0
     mfs_options = dict(chunk_steps=args.chunk_steps, workers=args.workers,
                        run_ahead=args.run_ahead, overlap_search=args.overlap_search,
                        search_decay=args.search_decay)
@@ -213,11 +234,13 @@ def main(argv=None) -> dict:
         cycles = args.cycles[min(i, len(args.cycles) - 1)]
         for actor in (None, args.actor) if args.actor else (None,):
             rows.append(measure(num_envs, cycles, args.warmup, mfs_options, args.quiet, actor,
-                                args.before))
+                                args.before, args.whole_run))
     print(table(rows))
     cases = [{"num_envs": r["n_envs"], "actor": "fresh" if r["actor"] == "fresh" else "saved",
               "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio_mean"],
               "ratio_per_hf_sample": r["ratio_per_hf_sample"],
+              "search_decay": args.search_decay,
+              "whole_run_cycles": len(r["sac_cycles_s"]) if args.whole_run else None,
               "target": TARGET_RATIOS.get(r["n_envs"], 1.2)} for r in rows]
     result = {"meta": {"commit": commit, "jax": jax.__version__,
                        "backend": jax.default_backend(),
