@@ -4,6 +4,7 @@ NumPy twin and, when installed, VMAS's navigation scenario on CPU.
     python -m benchmarks.sim_bench            # the full grid (a few minutes on 2 cores)
     python -m benchmarks.sim_bench --quick    # a small subset (seconds)
     PYTHONPATH=/tmp/bench python -m benchmarks.sim_bench --before mfsjax_old  # and an older copy
+    python -m benchmarks.sim_bench --substeps 2   # our sub-steps at VMAS's count, not HF's 10
 
 Each rollout step is naive policy -> step -> observe for every environment. JAX times warm calls
 of one jitted, vmapped, lax.scan-ned rollout, median of --repeats, with block_until_ready.
@@ -279,7 +280,7 @@ def run(args) -> dict:
     vmas_reason = vmas_available() if not args.no_vmas else "disabled by --no-vmas"
     args.vmas = vmas_reason is None
     rows = []
-    for fidelity in fidelities(args.lasers):
+    for fidelity in fidelities(args.lasers, args.substeps):
         for n_envs in args.envs:
             rows.append(throughput_row(fidelity, n_envs, args))
             if not args.quiet:
@@ -351,6 +352,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="observations with one laser slot per ray, as wide as VMAS's")
     parser.add_argument("--envs", type=int, nargs="+", help=f"default {ENV_COUNTS}")
     parser.add_argument("--lasers", type=int, nargs="+", help=f"default {LASER_LEVELS}")
+    parser.add_argument("--substeps", type=int, default=HF_SUBSTEPS,
+                        help=f"our sub-steps at every laser level (default HF's {HF_SUBSTEPS}; "
+                             "VMAS's navigation integrates 2)")
     parser.add_argument("--steps", type=int, help="steps per jax rollout (default 100)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--numpy-envs", type=int, help="envs the NumPy loop times (default 4)")
@@ -376,8 +380,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    for name in ("repeats", "vmas_threads", "steps", "numpy_envs", "numpy_steps", "vmas_steps",
-                 "episodes", "numpy_episodes"):
+    for name in ("repeats", "vmas_threads", "substeps", "steps", "numpy_envs", "numpy_steps",
+                 "vmas_steps", "episodes", "numpy_episodes"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
     return args

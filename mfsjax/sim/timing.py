@@ -38,9 +38,10 @@ class Fidelity(NamedTuple):
 LF = Fidelity(0, 1)
 
 
-def fidelities(lasers) -> list[Fidelity]:
-    """Every laser level at HF_SUBSTEPS, then the LF setting (no rays, one sub-step)."""
-    return [Fidelity(k, HF_SUBSTEPS) for k in lasers] + [LF]
+def fidelities(lasers, substeps: int = HF_SUBSTEPS) -> list[Fidelity]:
+    """Every laser level at `substeps` (by default HF's), then the LF setting (no rays, one
+    sub-step)."""
+    return [Fidelity(k, substeps) for k in lasers] + [LF]
 
 
 def initial_states(cfg: sim.SimConfig, n_envs: int, seed: int = 0) -> sim.SimState:
