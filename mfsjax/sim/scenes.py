@@ -34,8 +34,8 @@ def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anc
     n = points.shape[0]
     keys = jax.random.split(key, n)
 
-    # a loop, not n copies of the search: each copy cost XLA ~0.4 s of compile time, and a
-    # constant `placed` (as in reset) let it fold the first point's search over all E scenes
+    # a loop, not n unrolled searches: each copy takes XLA ~0.4 s to compile, and with a
+    # constant `placed` (as in reset) XLA would fold the first search over all E scenes
     def place(i, carry):
         points, placed = carry
         others = placed & (jnp.arange(n) != i)
