@@ -240,7 +240,7 @@ def main(argv=None) -> dict:
               "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio_mean"],
               "ratio_per_hf_sample": r["ratio_per_hf_sample"],
               "search_decay": args.search_decay,
-              "whole_run_cycles": len(r["sac_cycles_s"]) if args.whole_run else None,
+              "whole_run_cycles": len(r["per_cycle"]) if r["whole_run"] else None,
               "target": TARGET_RATIOS.get(r["n_envs"], 1.2)} for r in rows]
     result = {"meta": {"commit": commit, "jax": jax.__version__,
                        "backend": jax.default_backend(),
