@@ -8,31 +8,35 @@
     PYTHONPATH=/tmp/bench python -m benchmarks.mfs_bench --before mfsjax_old  # and an older copy
 
 The paper's settings: 6 vehicles, 128 rays, 10 sub-steps, cycles of 100 HF steps per
-environment, 20 SAC updates of batch 256 on the 128-128 MLP; the search with t_multi 2,
-t_max 100. A cycle is what `mfsjax.train.train` runs: the rollout (for mfs: chunks, searches,
-rewinds), storing the cycle's transitions, the updates. Both methods start from the same fresh
-actor (its own sampled actions, not the warm-up's uniform ones, so crashes are those of an
-untrained policy: the most puzzles), and with --actor also from a saved trained one (the crash
-rate of a run well into training), and run their cycles alternately, so other load on the machine
-hurts both alike. Reported: mean (the table's ratio) and median seconds per cycle, and per
-mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps, chunks,
-and where its time went. Prints a table and writes JSON (default
-benchmarks/results/mfs_bench.json, its `cases` one {num_envs, actor, sac_s, mfs_s, ratio}
-each). The mean is the measure at E > 1: an environment that runs ahead does part of the next
-cycle's work, so single cycles take 1 or 2 episodes' steps. A cycle is not the same data for
-the two methods: sac simulates 100 HF steps per environment, mfs more (a rewind simulates the
-steps after t_start again, and the paper's data cost counts them), so each row also gives the
-ratio per HF sample simulated (`ratio_per_hf_sample`). Every crash is searched
-(search_decay 0, the gate's value at the start of training): the most search work per cycle.
-With --whole-run, each E's cycles are instead one whole run of that many under MFSConfig's
-search gate (p = exp(-search_decay * cycle / cycles), as `train` runs it), measured from its
-first cycle on carries initialised again after the warm-up: what a training run with the
-defaults costs per cycle on average.
+environment, 20 SAC updates of batch 256 on the 128-128 MLP; the search with t_multi 2, t_max
+100. A cycle is what `mfsjax.train.train` runs: the rollout (for mfs: chunks, searches,
+rewinds), storing the cycle's transitions, the updates. sac is timed as train runs it, its
+device epoch (`Explorer.run_epoch`: `epoch_length` cycles in one compiled call, each cycle
+timed as the epoch's mean), and beside it as its pieces called one by one (`sac_loop`: rollout,
+store, updates, a host wait per cycle; what mfs's cycles were compared with before, about 5%
+slower at E = 1 and 25% at E = 1024). Both methods start from the same fresh actor (its own
+sampled actions, not the warm-up's uniform ones, so crashes are those of an untrained policy:
+the most puzzles), and with --actor also from a saved trained one (the crash rate of a run well
+into training), and run their cycles alternately, so other load on the machine hurts both
+alike. Reported: mean (the table's ratio) and median seconds per cycle, and per mfs cycle the
+HF samples, puzzles found and solved, LF samples, lockstep device steps, chunks, and where its
+time went. Prints a table and writes JSON (default benchmarks/results/mfs_bench.json, its
+`cases` one {num_envs, actor, sac_s, mfs_s, ratio, sac_loop_s, ratio_vs_loop} each). The mean
+is the measure at E > 1: an environment that runs ahead does part of the next cycle's work, so
+single cycles take 1 or 2 episodes' steps. A cycle is not the same data for the two methods:
+sac simulates 100 HF steps per environment, mfs more (a rewind simulates the steps after
+t_start again, and the paper's data cost counts them), so each row also gives the ratio per HF
+sample simulated (`ratio_per_hf_sample`). Every crash is searched (search_decay 0, the gate's
+value at the start of training): the most search work per cycle. With --whole-run, each E's
+cycles are instead one whole run of that many under MFSConfig's search gate (p =
+exp(-search_decay * cycle / cycles), as `train` runs it), measured from its first cycle on
+carries initialised again after the warm-up: what a training run with the defaults costs per
+cycle on average.
 The host transfers are compiled for every batch size before the first cycle
 (`mfs.compile_transfers`), so no measured cycle stops to compile one (a run pays that once).
 With --before PKG (an importable copy of an older mfsjax, every `mfsjax` in it renamed PKG)
-that copy's sac and mfs take their turns too, and each row adds their seconds per cycle and
-the speed-ups.
+that copy's sac loop and mfs take their turns too, and each row adds their seconds per cycle
+and the speed-ups.
 """
 
 from __future__ import annotations
@@ -57,29 +61,44 @@ TARGET_RATIOS = {1: 1.1, 1024: 1.2}  # mfs / sac per cycle at most, by E (others
 DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
 
 
+def epoch_length(cycles: int, longest: int = TrainConfig.eval_every) -> int:
+    """Cycles per call of sac's device epoch: the largest divisor of the measured cycles up to
+    train's default epoch (`TrainConfig.eval_every`), so the epochs cover them exactly."""
+    return max(k for k in range(1, min(cycles, longest) + 1) if cycles % k == 0)
+
+
 def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
-                  package: str = "mfsjax", prefix: str = "", run_cycles: int | None = None):
-    """-> {prefix + method: (init, cycle, solver)} for sac and mfs at the paper's settings with
-    E environments and MFSConfig(**mfs_options); cycle(carry, c, timings) runs training cycle c
-    as `train` does and blocks. actor: a saved actor (`mfsjax.train.train`'s actor.msgpack)
-    both start from instead of a fresh one. package: the mfsjax to build them from (an older
-    copy for --before; one from before `MFS.finish_stored` stores after its cycle instead).
-    run_cycles: the run's length the search gate fades over (default TrainConfig's 1000)."""
+                  package: str = "mfsjax", prefix: str = "", run_cycles: int | None = None,
+                  epoch_cycles: int | None = None):
+    """-> {prefix + contender: (init, cycle, solver, cycles_per_call)} at the paper's settings
+    with E environments and MFSConfig(**mfs_options); cycle(carry, c, timings) runs training
+    cycles c, c + 1, ... (cycles_per_call of them) as `train` does and blocks. Contenders:
+    "mfs" (`mfs.run_cycle`, storing, the updates); "sac_loop" (sac's pieces one call each:
+    rollout, store, updates); and, with epoch_cycles, "sac": sac as `train` runs it, its
+    device epoch (`Explorer.run_epoch`) of epoch_cycles cycles per call. actor: a saved actor
+    (`mfsjax.train.train`'s actor.msgpack) all start from instead of a fresh one. package: the
+    mfsjax to build them from (an older copy for --before; one from before
+    `MFS.finish_stored` stores after its cycle instead). run_cycles: the run's length the
+    search gate fades over (default TrainConfig's 1000)."""
     load = lambda name: importlib.import_module(f"{package}.{name}")
     pkg_mfs, pkg_train = load("mfs"), load("train")
     sim_cfg = load("sim").SimConfig()
+    # no warm-up of uniform actions: every cycle acts with the actor and updates (the device
+    # epoch derives both from the step count; the other contenders are told so)
     sac_cfg = load("sac").SACConfig(
-        buffer_size=max(100_000, 100 * num_envs * sim_cfg.n_vehicles))
+        buffer_size=max(100_000, 100 * num_envs * sim_cfg.n_vehicles), warmup_steps=0)
     mfs_cfg = pkg_mfs.MFSConfig(**mfs_options)
     zeros = load("tally").Tally.zeros
+    acting = jnp.asarray(False)  # the actor's own actions
     runners = {}
     for method in ("sac", "mfs"):
-        train_cfg = pkg_train.TrainConfig(method=method, num_envs=num_envs,
-                                          **({"cycles": run_cycles} if run_cycles else {}))
+        run = {"cycles": run_cycles} if run_cycles else {}
+        if method == "sac" and epoch_cycles:  # its epochs; the run's length changes nothing
+            run = {"eval_every": epoch_cycles, "cycles": run_cycles or epoch_cycles}
+        train_cfg = pkg_train.TrainConfig(method=method, num_envs=num_envs, **run)
         trainer = pkg_train.make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
         solver = pkg_mfs.Solver(sim_cfg, mfs_cfg) if method == "mfs" else None
         stores = getattr(trainer.mfs, "finish_stored", None) is not None
-        acting = jnp.asarray(False)  # the actor's own actions
 
         def cycle(carry, c, timings, trainer=trainer, solver=solver, stores=stores):
             tally = zeros(1)
@@ -108,40 +127,54 @@ def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
             return carry if trainer.mfs is None else pkg_mfs.compile_transfers(trainer.mfs,
                                                                               carry)
 
-        runners[prefix + method] = (init, cycle, solver)
+        runners[prefix + ("sac_loop" if method == "sac" else method)] = (init, cycle, solver, 1)
+        if method == "sac" and epoch_cycles:
+            explorer = pkg_train.EXPLORERS["sac"](trainer, train_cfg, sim_cfg, mfs_cfg, sac_cfg)
+
+            def epoch(carry, c, timings, explorer=explorer):
+                carry, tally, outputs = explorer.run_epoch(carry, zeros(1))
+                jax.device_get(outputs)
+                return jax.block_until_ready(carry), tally
+
+            runners[prefix + "sac"] = (init, epoch, None, epoch_cycles)
     return runners
 
 
 def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
             quiet: bool, actor: Path | None = None, before: str | None = None,
             whole_run: bool = False) -> dict:
-    """Warm-up cycles, then `cycles` measured ones, every method in turn. whole_run: the
-    measured cycles are a whole run of that many (the gate fades over them as over a
-    training run), from carries initialised again after the warm-up."""
+    """Warm-up cycles, then `cycles` measured ones, every contender in turn (sac's device
+    epoch once per epoch_length(cycles) of them, each of its cycles timed as the epoch's
+    mean). whole_run: the measured cycles are a whole run of that many (the gate fades over
+    them as over a training run), from carries initialised again after the warm-up."""
     run_cycles = cycles if whole_run else None
-    runners = cycle_runners(num_envs, mfs_options, actor, run_cycles=run_cycles)
+    runners = cycle_runners(num_envs, mfs_options, actor, run_cycles=run_cycles,
+                            epoch_cycles=epoch_length(cycles))
     if before:
         runners |= cycle_runners(num_envs, mfs_options, actor, before, "before_", run_cycles)
-    carries = {method: init() for method, (init, _, _) in runners.items()}
-    seconds = {method: [] for method in runners}
+    carries = {name: runner[0]() for name, runner in runners.items()}
+    seconds = {name: [] for name in runners}
     per_cycle = []
     for c in range(warmup):
-        for method, (_, cycle, _) in runners.items():
-            carries[method], _ = cycle(carries[method], c, Counter())
+        for name, (_, cycle, _, per_call) in runners.items():
+            if c % per_call == 0:
+                carries[name], _ = cycle(carries[name], c, Counter())
         if not quiet:
             print(f"  E={num_envs} cycle {c} (warm-up)", flush=True)
     if whole_run:
-        carries = {method: init() for method, (init, _, _) in runners.items()}
+        carries = {name: runner[0]() for name, runner in runners.items()}
     first = 0 if whole_run else warmup
     for c in range(first, first + cycles):
-        for method, (_, cycle, _) in runners.items():
+        for name, (_, cycle, _, per_call) in runners.items():
+            if (c - first) % per_call:
+                continue  # within the epoch timed at its first cycle
             timings = Counter()
             started = time.perf_counter()
-            carries[method], tally = cycle(carries[method], c, timings)
-            seconds[method].append(time.perf_counter() - started)
-            if method == "mfs":
+            carries[name], tally = cycle(carries[name], c, timings)
+            seconds[name] += [(time.perf_counter() - started) / per_call] * per_call
+            if name == "mfs":
                 per_cycle.append({
-                    "seconds": seconds[method][-1], "hf_samples": int(tally.hf_samples[0]),
+                    "seconds": seconds[name][-1], "hf_samples": int(tally.hf_samples[0]),
                     "puzzles_found": int(tally.puzzles_found[0]),
                     "puzzles_solved": int(tally.puzzles_solved[0]),
                     "lf_samples": int(tally.lf_samples[0]), "rewinds": int(tally.rewinds[0]),
@@ -149,21 +182,23 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
         if not quiet:
             print(f"  E={num_envs} cycle {c}: "
                   + ", ".join(f"{m} {s[-1]:.3f} s" for m, s in seconds.items()), flush=True)
-    for _, _, solver in runners.values():
-        if solver:
-            solver.close()
-    stats = {method: {"median_s": float(np.median(s)), "mean_s": float(np.mean(s)),
-                      "cycles_s": s} for method, s in seconds.items()}
+    for runner in runners.values():
+        if runner[2]:
+            runner[2].close()
+    stats = {name: {"median_s": float(np.median(s)), "mean_s": float(np.mean(s)),
+                    "cycles_s": s} for name, s in seconds.items()}
     mean = lambda key: float(np.mean([row.get(key, 0.0) for row in per_cycle]))
+    ratio = lambda base, key="mean_s": stats["mfs"][key] / stats[base][key]
     return {
         "n_envs": num_envs, "actor": str(actor) if actor else "fresh", "whole_run": whole_run,
+        "epoch_cycles": runners["sac"][3],
         **{f"{m}_{k}": v for m, d in stats.items() for k, v in d.items()},
-        "ratio_median": stats["mfs"]["median_s"] / stats["sac"]["median_s"],
-        "ratio_mean": stats["mfs"]["mean_s"] / stats["sac"]["mean_s"],
+        "ratio_median": ratio("sac", "median_s"), "ratio_mean": ratio("sac"),
+        "ratio_vs_loop": ratio("sac_loop"),
         "ratio_per_hf_sample": (stats["mfs"]["mean_s"] / mean("hf_samples"))
         / (stats["sac"]["mean_s"] / (TrainConfig().steps_per_cycle * num_envs)),  # sac's
         **({f"{m}_speedup": stats[f"before_{m}"]["mean_s"] / stats[m]["mean_s"]
-            for m in ("sac", "mfs")} if before else {}),
+            for m in ("sac_loop", "mfs")} if before else {}),
         "per_cycle": per_cycle,
         **{f"mfs_{key}_per_cycle": mean(key) for key in (
             "hf_samples", "puzzles_found", "puzzles_solved", "lf_samples", "rewinds", "steps",
@@ -172,26 +207,29 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
 
 
 def table(rows: list[dict]) -> str:
-    head = (f"{'E':>5} {'actor':>7} {'sac s/cycle':>12} {'mfs s/cycle':>12} {'ratio':>6} "
-            f"{'per HF':>6} {'hf/cycle':>9} {'found':>7} {'solved':>7} {'lf/cycle':>9} "
-            f"{'steps':>6} {'chunks':>6} {'roll s':>7} {'search s':>8}")
+    head = (f"{'E':>5} {'actor':>7} {'sac s/cycle':>12} {'sac loop s':>11} {'mfs s/cycle':>12} "
+            f"{'ratio':>6} {'vs loop':>7} {'per HF':>6} {'hf/cycle':>9} {'found':>7} "
+            f"{'solved':>7} {'lf/cycle':>9} {'steps':>6} {'chunks':>6} {'roll s':>7} "
+            f"{'search s':>8}")
     lines = [head]
     for r in rows:
         lines.append(
             f"{r['n_envs']:>5} {'fresh' if r['actor'] == 'fresh' else 'saved':>7} "
-            f"{r['sac_mean_s']:>12.3f} {r['mfs_mean_s']:>12.3f} "
-            f"{r['ratio_mean']:>6.2f} {r['ratio_per_hf_sample']:>6.2f} "
-            f"{r['mfs_hf_samples_per_cycle']:>9.0f} "
+            f"{r['sac_mean_s']:>12.3f} {r['sac_loop_mean_s']:>11.3f} {r['mfs_mean_s']:>12.3f} "
+            f"{r['ratio_mean']:>6.2f} {r['ratio_vs_loop']:>7.2f} "
+            f"{r['ratio_per_hf_sample']:>6.2f} {r['mfs_hf_samples_per_cycle']:>9.0f} "
             f"{r['mfs_puzzles_found_per_cycle']:>7.1f} {r['mfs_puzzles_solved_per_cycle']:>7.1f} "
             f"{r['mfs_lf_samples_per_cycle']:>9.0f} {r['mfs_steps_per_cycle']:>6.0f} "
             f"{r['mfs_chunks_per_cycle']:>6.1f} {r['mfs_rollout_per_cycle']:>7.3f} "
             f"{r['mfs_search_per_cycle']:>8.3f}"
-            + (f"  before: sac {r['before_sac_mean_s']:.3f} ({r['sac_speedup']:.2f}x), mfs "
-               f"{r['before_mfs_mean_s']:.3f} ({r['mfs_speedup']:.2f}x)"
-               if "sac_speedup" in r else ""))
-    lines.append(f"(means over the measured cycles; ratio = mfs / sac per cycle, target <= "
-                 f"{TARGET_RATIOS} by E; per HF: the ratio per HF sample simulated; hf, found, "
-                 f"solved, lf, steps, chunks, roll and search are means per mfs cycle)")
+            + (f"  before: sac loop {r['before_sac_loop_mean_s']:.3f} "
+               f"({r['sac_loop_speedup']:.2f}x), mfs {r['before_mfs_mean_s']:.3f} "
+               f"({r['mfs_speedup']:.2f}x)" if "sac_loop_speedup" in r else ""))
+    lines.append(f"(means over the measured cycles; sac: its device epoch, as train runs it; "
+                 f"ratio = mfs / sac per cycle, target <= {TARGET_RATIOS} by E; vs loop: mfs / "
+                 f"sac's pieces called one by one; per HF: the ratio per HF sample simulated; "
+                 f"hf, found, solved, lf, steps, chunks, roll and search are means per mfs "
+                 f"cycle)")
     return "\n".join(lines)
 
 
@@ -238,6 +276,7 @@ def main(argv=None) -> dict:
     print(table(rows))
     cases = [{"num_envs": r["n_envs"], "actor": "fresh" if r["actor"] == "fresh" else "saved",
               "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio_mean"],
+              "sac_loop_s": r["sac_loop_mean_s"], "ratio_vs_loop": r["ratio_vs_loop"],
               "ratio_per_hf_sample": r["ratio_per_hf_sample"],
               "search_decay": args.search_decay,
               "whole_run_cycles": len(r["per_cycle"]) if r["whole_run"] else None,
