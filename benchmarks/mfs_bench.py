@@ -13,14 +13,14 @@ environment, 20 SAC updates of batch 256 on the 128-128 MLP; the search with t_m
 rewinds), storing the cycle's transitions, the updates. sac is timed as train runs it, its
 device epoch (`Explorer.run_epoch`: `epoch_length` cycles in one compiled call, each cycle
 timed as the epoch's mean), and beside it as its pieces called one by one (`sac_loop`: rollout,
-store, updates, a host wait per cycle; what mfs's cycles were compared with before, up to a
-tenth slower at E = 1 and a tenth to a third at E = 1024 on the project's CPU). Both methods
-start from the same fresh actor (its own sampled actions, not the warm-up's uniform ones, so
-crashes are those of an untrained policy: the most puzzles), and with --actor also from a saved
-trained one (the crash rate of a run well into training), and run their cycles alternately, so
-other load on the machine hurts both alike. Reported: mean (the table's ratio) and median
-seconds per cycle, and per mfs cycle the HF samples, puzzles found and solved, LF samples,
-lockstep device steps, chunks, and where its time went. Prints a table and writes JSON (default
+store, updates, a host wait per cycle; what mfs's cycles were compared with before, slower by
+up to 10% at E = 1 and by 9-44% at E = 1024 on the project's CPU). Both methods start from the
+same fresh actor (its own sampled actions, not the warm-up's uniform ones, so crashes are those
+of an untrained policy: the most puzzles), and with --actor also from a saved trained one (the
+crash rate of a run well into training), and run their cycles alternately, so other load on the
+machine hurts both alike. Reported: mean (the table's ratio) and median seconds per cycle, and
+per mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps,
+chunks, and where its time went. Prints a table and writes JSON (default
 benchmarks/results/mfs_bench.json, its `cases` one {num_envs, actor, sac_s, mfs_s, ratio,
 sac_loop_s, ratio_vs_loop} each). The mean is the measure at E > 1: an environment that runs
 ahead does part of the next cycle's work, so single cycles take 1 or 2 episodes' steps. A cycle
