@@ -98,7 +98,10 @@ class MFSConfig:
     are the authors' code. Its horizon, the longest plan in MDP steps, must be an int here
     (plans have a fixed buffer).
     search_once_per_window: after a rewind for a crash at episode step t, crashes at steps
-    <= t of that episode start no search (as the authors' code). workers: processes solving
+    <= t of that episode start no search (as the authors' code). Without it an environment
+    whose plan crashes again the same way is searched again from the same restored state,
+    gets the same plan and can be rewound forever (seen with 3 vehicles, all in the
+    puzzle), so a cycle need not end. workers: processes solving
     the puzzles of one chunk when it has at least parallel_min of them (-1: one per CPU, but
     one fewer with overlap_search, whose rollout keeps a CPU busy; 0 or 1, the default: in
     this process, since a batch's vectorised search pays per round, not per puzzle, and
