@@ -92,8 +92,10 @@ def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
     acting = jnp.asarray(False)  # the actor's own actions
     runners = {}
     for method in ("sac", "mfs"):
-        run = {"cycles": run_cycles} if run_cycles else {}
-        if method == "sac" and epoch_cycles:  # its epochs; the run's length changes nothing
+        # a run's length must be whole epochs; sac's epoch is its contender's call
+        run = ({"cycles": run_cycles, "eval_every": epoch_length(run_cycles)} if run_cycles
+               else {})
+        if method == "sac" and epoch_cycles:  # the run's length changes nothing in its pieces
             run = {"eval_every": epoch_cycles, "cycles": run_cycles or epoch_cycles}
         train_cfg = pkg_train.TrainConfig(method=method, num_envs=num_envs, **run)
         trainer = pkg_train.make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
