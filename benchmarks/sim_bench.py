@@ -7,7 +7,10 @@ NumPy twin and, when installed, VMAS's navigation scenario on CPU.
     python -m benchmarks.sim_bench --substeps 2   # our sub-steps at VMAS's count, not HF's 10
 
 Each rollout step is naive policy -> step -> observe for every environment. JAX times warm calls
-of one jitted, vmapped, lax.scan-ned rollout, median of --repeats, with block_until_ready.
+of one jitted, vmapped, lax.scan-ned rollout, median of --repeats, with block_until_ready. JAX
+starts the CPU as --cpu-devices devices (default one per core, `mfsjax.devices.use_cpu_cores`)
+and the environments are split over them (`split_envs`); the same rollout on one of those
+devices, where XLA splits each kernel over the cores instead, is timed in turn with it.
 VMAS runs its own navigation scenario (holonomic agents, 2 physics sub-steps fixed by the
 scenario, a lidar of the same rays, range and disc radius) with a naive go-to-goal action, on
 --vmas-threads torch threads (default 1: on a shared 2-core machine torch's two OpenMP
@@ -38,6 +41,7 @@ import jax
 
 from experiments.tables import fmt, markdown_table
 from mfsjax import sim
+from mfsjax.devices import env_sharding, split_envs, use_cpu_cores
 from mfsjax.sim.timing import (
     HF_SUBSTEPS,
     LF,
@@ -70,15 +74,17 @@ def bench_config(fidelity: Fidelity, n_vehicles: int = N_VEHICLES,
                          substeps=fidelity.substeps, obs_laser_dim=slots)
 
 
-def jax_run(cfg: sim.SimConfig, n_envs: int, steps: int, package: str = "mfsjax"
-            ) -> Callable[[], object]:
+def jax_run(cfg: sim.SimConfig, n_envs: int, steps: int, package: str = "mfsjax",
+            split: bool = True) -> Callable[[], object]:
     """One blocking call of the naive rollout of cfg over n_envs environments, built from
-    `package` (an older copy of mfsjax for --before) on the same scenes."""
+    `package` (an older copy of mfsjax for --before) on the same scenes, split over the local
+    devices (split) or on the first."""
     pkg_sim = importlib.import_module(f"{package}.sim")
     timing = importlib.import_module(f"{package}.sim.timing")
     cfg = pkg_sim.SimConfig(**dataclasses.asdict(cfg))
     rollout = timing.make_naive_rollout(cfg, steps)
     states = timing.initial_states(cfg, n_envs)
+    states = split_envs(states) if split else jax.device_put(states, jax.local_devices()[0])
     return lambda: jax.block_until_ready(rollout(states))
 
 
@@ -141,6 +147,8 @@ class Row(NamedTuple):
     vmas_vehicle_steps_per_s: float | None
     vmas_us_per_transition: float | None
     before_vehicle_steps_per_s: float | None = None  # --before's copy, timed in turn with ours
+    jax_devices: int = 1  # the devices ours ran split over
+    one_device_vehicle_steps_per_s: float | None = None  # ours on one device, in turn with ours
 
 
 def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
@@ -152,7 +160,10 @@ def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
     def rates(seconds, envs, steps):
         return n * envs * steps / seconds, 1e6 * seconds / (envs * steps)
 
+    devices = env_sharding(n_envs).mesh.size
     runs = {"jax": jax_run(cfg, n_envs, args.steps)}
+    if devices > 1:
+        runs["one_device"] = jax_run(cfg, n_envs, args.steps, split=False)
     if args.before:
         runs["before"] = jax_run(cfg, n_envs, args.steps, args.before)
     if args.vmas and not fidelity.is_lf:
@@ -161,6 +172,7 @@ def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
     seconds = dict(zip(runs, interleaved_median_seconds(list(runs.values()), args.repeats)))
     jax_rate = rates(seconds["jax"], n_envs, args.steps)
     before_rate = rates(seconds["before"], n_envs, args.steps)[0] if args.before else None
+    one_device_rate = rates(seconds.get("one_device", seconds["jax"]), n_envs, args.steps)[0]
     vmas_rate = rates(seconds["vmas"], n_envs, args.vmas_steps) if "vmas" in seconds else (
         None, None)
     numpy_rate, numpy_envs = (None, None), None
@@ -169,7 +181,7 @@ def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
         numpy_rate = rates(numpy_seconds(cfg, numpy_envs, args.numpy_steps, args.repeats),
                            numpy_envs, args.numpy_steps)
     return Row(fidelity.n_laser, fidelity.substeps, n_envs, args.steps, *jax_rate, *numpy_rate,
-               numpy_envs, *vmas_rate, before_rate)
+               numpy_envs, *vmas_rate, before_rate, devices, one_device_rate)
 
 
 def cost_ratios(rows: list[Row]) -> list[dict]:
@@ -208,19 +220,23 @@ def write_report(path: Path, report: dict) -> None:
 
 
 def throughput_table(rows: list[Row]) -> str:
-    header = ["fidelity", "E", "jax veh-steps/s", "jax us/transition", "numpy veh-steps/s",
-              "numpy envs timed", "jax/numpy", "vmas veh-steps/s", "jax/vmas"]
+    header = ["fidelity", "E", "jax devices", "jax veh-steps/s", "jax us/transition",
+              "jax 1 device", "numpy veh-steps/s", "numpy envs timed", "jax/numpy",
+              "vmas veh-steps/s", "jax/vmas", "jax 1 device/vmas"]
     before = any(r.before_vehicle_steps_per_s is not None for r in rows)
     header += ["before veh-steps/s", "jax/before"] if before else []
     lines = []
     for r in rows:
         ratio = lambda other: None if other is None else r.jax_vehicle_steps_per_s / other
-        lines.append([Fidelity(r.n_laser, r.substeps).label, str(r.n_envs),
+        vmas = r.vmas_vehicle_steps_per_s
+        lines.append([Fidelity(r.n_laser, r.substeps).label, str(r.n_envs), str(r.jax_devices),
                       fmt(r.jax_vehicle_steps_per_s), fmt(r.jax_us_per_transition),
+                      fmt(r.one_device_vehicle_steps_per_s),
                       fmt(r.numpy_vehicle_steps_per_s), fmt(r.numpy_envs_timed, "d"),
-                      fmt(ratio(r.numpy_vehicle_steps_per_s), ".0f"),
-                      fmt(r.vmas_vehicle_steps_per_s),
-                      fmt(ratio(r.vmas_vehicle_steps_per_s), ".1f")] + ([
+                      fmt(ratio(r.numpy_vehicle_steps_per_s), ".0f"), fmt(vmas),
+                      fmt(ratio(vmas), ".1f"),
+                      fmt(None if vmas is None else r.one_device_vehicle_steps_per_s / vmas,
+                          ".1f")] + ([
                       fmt(r.before_vehicle_steps_per_s),
                       fmt(ratio(r.before_vehicle_steps_per_s), ".2f")] if before else []))
     return markdown_table(header, lines)
@@ -294,7 +310,9 @@ def run(args) -> dict:
                  "args": vars(args),
                  "vmas": vmas_reason or _vmas_version(),
                  "method": "naive policy -> step -> observe per step; jax: warm calls, median "
-                           "of repeats, sampled in turn with --before's and vmas's; numpy: envs "
+                           "of repeats, the environments split over the jax devices, sampled "
+                           "in turn with the same on one device, --before's and vmas's; numpy: "
+                           "envs "
                            "one at a time, numpy_envs_timed of E timed and scaled; vmas: "
                            "navigation scenario on CPU, its 2 sub-steps, "
                            f"{args.vmas_threads} torch thread(s)"},
@@ -361,6 +379,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--numpy-steps", type=int, help="steps per NumPy env (default 100)")
     parser.add_argument("--vmas-steps", type=int, help="steps per VMAS timing (default 10)")
     parser.add_argument("--vmas-threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1,
+                        help="JAX CPU devices to start (default one per core); ours runs "
+                             "its environments split over them")
     parser.add_argument("--episodes", type=int, help="fidelity-cost episodes (default 100)")
     parser.add_argument("--numpy-episodes", type=int,
                         help="fidelity-cost episodes the NumPy loop times (default 100)")
@@ -380,8 +401,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    for name in ("repeats", "vmas_threads", "substeps", "steps", "numpy_envs", "numpy_steps",
-                 "vmas_steps", "episodes", "numpy_episodes"):
+    for name in ("repeats", "vmas_threads", "cpu_devices", "substeps", "steps", "numpy_envs",
+                 "numpy_steps", "vmas_steps", "episodes", "numpy_episodes"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
     return args
@@ -389,6 +410,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    use_cpu_cores(args.cpu_devices)
     results = run(args)
     print(report(results))
     write_report(args.out, results)

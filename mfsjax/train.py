@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mfsjax import mfs, sim
 from mfsjax.actors import save_actors
+from mfsjax.devices import make_mesh
 from mfsjax.env import NavigationEnv
 from mfsjax.mfs import MFS, MFSConfig
 from mfsjax.rollout import (
@@ -186,15 +186,6 @@ class Trainer(NamedTuple):
     shard: Callable  # carry -> the carry placed on the mesh
     mesh: Mesh
     mfs: MFS | None = None  # the MFS rollout (methods mfs and expert), else None
-
-
-def make_mesh(seeds: int, num_envs: int, devices=None) -> Mesh:
-    """A (seed, env) mesh over the local devices: seeds take what divides them, envs the rest."""
-    devices = list(jax.local_devices() if devices is None else devices)
-    seed_devices = math.gcd(seeds, len(devices))
-    env_devices = math.gcd(num_envs, len(devices) // seed_devices)
-    grid = np.array(devices[:seed_devices * env_devices]).reshape(seed_devices, env_devices)
-    return Mesh(grid, ("seed", "env"))
 
 
 def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
