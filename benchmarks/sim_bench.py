@@ -356,10 +356,14 @@ def report(results: dict) -> str:
     if t["measured"]:
         parts += ["", f"target at E=4096, 128 rays: {t['jax_vehicle_steps_per_s']:.3g} "
                       f"vehicle-steps/s (>= {t['target_vehicle_steps_per_s']:.0e}: "
-                      f"{'met' if t['vehicle_steps_met'] else 'NOT met'}); "
+                      f"{_verdict(t['vehicle_steps_met'])}); "
                       f"{fmt(t['speedup_over_numpy'], '.0f')}x the NumPy loop (>= "
-                      f"{t['target_speedup']}x: {'met' if t['speedup_met'] else 'NOT met'})"]
+                      f"{t['target_speedup']}x: {_verdict(t['speedup_met'])})"]
     return "\n".join(parts)
+
+
+def _verdict(met: bool | None) -> str:
+    return "not measured" if met is None else "met" if met else "NOT met"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
