@@ -5,6 +5,7 @@
     python -m benchmarks.mfs_bench --envs 1 --cycles 10
     python -m benchmarks.mfs_bench --quick             # E = 1, 3 cycles
     python -m benchmarks.mfs_bench --whole-run --cycles 100 20  # whole runs under the gate
+    python -m benchmarks.mfs_bench --whole-run --cycles 100 20 --rounds 5  # each run 5 times
     PYTHONPATH=/tmp/bench python -m benchmarks.mfs_bench --before mfsjax_old  # and an older copy
 
 The paper's settings: 6 vehicles, 128 rays, 10 sub-steps, cycles of 100 HF steps per
@@ -31,7 +32,10 @@ searched (search_decay 0, the gate's value at the start of training): the most s
 cycle. With --whole-run, each E's cycles are instead one whole run of that many under
 MFSConfig's search gate (p = exp(-search_decay * cycle / cycles), as `train` runs it), measured
 from its first cycle on carries initialised again after the warm-up: what a training run with
-the defaults costs per cycle on average.
+the defaults costs per cycle on average. With --rounds R the measured cycles are taken R times
+(R whole runs with --whole-run) and each ratio is the median of the R rounds' ratios of means,
+so that the VM's slow spells, which last about as long as a contender's block of cycles, do
+not decide it.
 The host transfers are compiled for every batch size before the first cycle
 (`mfs.compile_transfers`), so no measured cycle stops to compile one (a run pays that once).
 With --before PKG (an importable copy of an older mfsjax, every `mfsjax` in it renamed PKG)
@@ -144,11 +148,14 @@ def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
 
 def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
             quiet: bool, actor: Path | None = None, before: str | None = None,
-            whole_run: bool = False) -> dict:
-    """Warm-up cycles, then `cycles` measured ones, every contender in turn (sac's device
-    epoch once per epoch_length(cycles) of them, each of its cycles timed as the epoch's
-    mean). whole_run: the measured cycles are a whole run of that many (the gate fades over
-    them as over a training run), from carries initialised again after the warm-up."""
+            whole_run: bool = False, rounds: int = 1) -> dict:
+    """Warm-up cycles, then `rounds` rounds of `cycles` measured ones, every contender in turn
+    (sac's device epoch once per epoch_length(cycles) of them, each of its cycles timed as the
+    epoch's mean). whole_run: each round's cycles are a whole run of that many (the gate fades
+    over them as over a training run), from carries initialised again; else the rounds go on
+    from each other. The ratios are the median over the rounds of each round's ratio of mean
+    seconds per cycle: a slow spell of the machine that lands on one contender's block of
+    cycles moves one round, not the median."""
     run_cycles = cycles if whole_run else None
     runners = cycle_runners(num_envs, mfs_options, actor, run_cycles=run_cycles,
                             epoch_cycles=epoch_length(cycles))
@@ -163,27 +170,30 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
                 carries[name], _ = cycle(carries[name], c, Counter())
         if not quiet:
             print(f"  E={num_envs} cycle {c} (warm-up)", flush=True)
-    if whole_run:
-        carries = {name: runner[0]() for name, runner in runners.items()}
-    first = 0 if whole_run else warmup
-    for c in range(first, first + cycles):
-        for name, (_, cycle, _, per_call) in runners.items():
-            if (c - first) % per_call:
-                continue  # within the epoch timed at its first cycle
-            timings = Counter()
-            started = time.perf_counter()
-            carries[name], tally = cycle(carries[name], c, timings)
-            seconds[name] += [(time.perf_counter() - started) / per_call] * per_call
-            if name == "mfs":
-                per_cycle.append({
-                    "seconds": seconds[name][-1], "hf_samples": int(tally.hf_samples[0]),
-                    "puzzles_found": int(tally.puzzles_found[0]),
-                    "puzzles_solved": int(tally.puzzles_solved[0]),
-                    "lf_samples": int(tally.lf_samples[0]), "rewinds": int(tally.rewinds[0]),
-                    **{k: float(v) for k, v in timings.items()}})
-        if not quiet:
-            print(f"  E={num_envs} cycle {c}: "
-                  + ", ".join(f"{m} {s[-1]:.3f} s" for m, s in seconds.items()), flush=True)
+    for round_ in range(rounds):
+        if whole_run:
+            carries = {name: runner[0]() for name, runner in runners.items()}
+        first = 0 if whole_run else warmup + round_ * cycles
+        for c in range(first, first + cycles):
+            for name, (_, cycle, _, per_call) in runners.items():
+                if (c - first) % per_call:
+                    continue  # within the epoch timed at its first cycle
+                timings = Counter()
+                started = time.perf_counter()
+                carries[name], tally = cycle(carries[name], c, timings)
+                seconds[name] += [(time.perf_counter() - started) / per_call] * per_call
+                if name == "mfs":
+                    per_cycle.append({
+                        "round": round_, "seconds": seconds[name][-1],
+                        "hf_samples": int(tally.hf_samples[0]),
+                        "puzzles_found": int(tally.puzzles_found[0]),
+                        "puzzles_solved": int(tally.puzzles_solved[0]),
+                        "lf_samples": int(tally.lf_samples[0]),
+                        "rewinds": int(tally.rewinds[0]),
+                        **{k: float(v) for k, v in timings.items()}})
+            if not quiet:
+                print(f"  E={num_envs} round {round_} cycle {c}: "
+                      + ", ".join(f"{m} {s[-1]:.3f} s" for m, s in seconds.items()), flush=True)
     for runner in runners.values():
         if runner[2]:
             runner[2].close()
@@ -191,12 +201,18 @@ def measure(num_envs: int, cycles: int, warmup: int, mfs_options: dict,
                     "cycles_s": s} for name, s in seconds.items()}
     mean = lambda key: float(np.mean([row.get(key, 0.0) for row in per_cycle]))
     ratio = lambda base, key="mean_s": stats["mfs"][key] / stats[base][key]
+    by_round = lambda name: np.reshape(seconds[name], (rounds, cycles)).mean(axis=1)
+    round_ratios = {base: (by_round("mfs") / by_round(base)).tolist()
+                    for base in ("sac", "sac_loop")}
     return {
         "n_envs": num_envs, "actor": str(actor) if actor else "fresh", "whole_run": whole_run,
         "epoch_cycles": runners["sac"][3],
         **{f"{m}_{k}": v for m, d in stats.items() for k, v in d.items()},
+        "rounds": rounds, "ratio_rounds": round_ratios["sac"],
+        "ratio_vs_loop_rounds": round_ratios["sac_loop"],
+        "ratio": float(np.median(round_ratios["sac"])),
         "ratio_median": ratio("sac", "median_s"), "ratio_mean": ratio("sac"),
-        "ratio_vs_loop": ratio("sac_loop"),
+        "ratio_vs_loop": float(np.median(round_ratios["sac_loop"])),
         "ratio_per_hf_sample": (stats["mfs"]["mean_s"] / mean("hf_samples"))
         / (stats["sac"]["mean_s"] / (TrainConfig().steps_per_cycle * num_envs)),  # sac's
         **({f"{m}_speedup": stats[f"before_{m}"]["mean_s"] / stats[m]["mean_s"]
@@ -218,7 +234,7 @@ def table(rows: list[dict]) -> str:
         lines.append(
             f"{r['n_envs']:>5} {'fresh' if r['actor'] == 'fresh' else 'saved':>7} "
             f"{r['sac_mean_s']:>12.3f} {r['sac_loop_mean_s']:>11.3f} {r['mfs_mean_s']:>12.3f} "
-            f"{r['ratio_mean']:>6.2f} {r['ratio_vs_loop']:>7.2f} "
+            f"{r['ratio']:>6.2f} {r['ratio_vs_loop']:>7.2f} "
             f"{r['ratio_per_hf_sample']:>6.2f} {r['mfs_hf_samples_per_cycle']:>9.0f} "
             f"{r['mfs_puzzles_found_per_cycle']:>7.1f} {r['mfs_puzzles_solved_per_cycle']:>7.1f} "
             f"{r['mfs_lf_samples_per_cycle']:>9.0f} {r['mfs_steps_per_cycle']:>6.0f} "
@@ -228,7 +244,8 @@ def table(rows: list[dict]) -> str:
                f"({r['sac_loop_speedup']:.2f}x), mfs {r['before_mfs_mean_s']:.3f} "
                f"({r['mfs_speedup']:.2f}x)" if "sac_loop_speedup" in r else ""))
     lines.append(f"(means over the measured cycles; sac: its device epoch, as train runs it; "
-                 f"ratio = mfs / sac per cycle, target <= {TARGET_RATIOS} by E; vs loop: mfs / "
+                 f"ratio = mfs / sac per cycle (the median over the rounds of each round's "
+                 f"ratio of means), target <= {TARGET_RATIOS} by E; vs loop: mfs / "
                  f"sac's pieces called one by one; per HF: the ratio per HF sample simulated; "
                  f"hf, found, solved, lf, steps, chunks, roll and search are means per mfs "
                  f"cycle)")
@@ -241,6 +258,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--cycles", type=int, nargs="+", default=[20, 4],
                         help="measured cycles per entry of --envs (the last value repeats)")
     parser.add_argument("--warmup", type=int, default=1, help="cycles before measuring")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="rounds of --cycles measured cycles (whole runs with --whole-run)")
     parser.add_argument("--chunk-steps", type=int, default=mfs.MFSConfig.chunk_steps)
     parser.add_argument("--workers", type=int, default=mfs.MFSConfig.workers)
     parser.add_argument("--run-ahead", type=int, default=mfs.MFSConfig.run_ahead)
@@ -274,14 +293,15 @@ def main(argv=None) -> dict:
         cycles = args.cycles[min(i, len(args.cycles) - 1)]
         for actor in (None, args.actor) if args.actor else (None,):
             rows.append(measure(num_envs, cycles, args.warmup, mfs_options, args.quiet, actor,
-                                args.before, args.whole_run))
+                                args.before, args.whole_run, args.rounds))
     print(table(rows))
     cases = [{"num_envs": r["n_envs"], "actor": "fresh" if r["actor"] == "fresh" else "saved",
-              "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio_mean"],
+              "sac_s": r["sac_mean_s"], "mfs_s": r["mfs_mean_s"], "ratio": r["ratio"],
+              "rounds": r["rounds"], "ratio_rounds": r["ratio_rounds"],
               "sac_loop_s": r["sac_loop_mean_s"], "ratio_vs_loop": r["ratio_vs_loop"],
               "ratio_per_hf_sample": r["ratio_per_hf_sample"],
               "search_decay": args.search_decay,
-              "whole_run_cycles": len(r["per_cycle"]) if r["whole_run"] else None,
+              "whole_run_cycles": len(r["per_cycle"]) // r["rounds"] if r["whole_run"] else None,
               "target": TARGET_RATIOS.get(r["n_envs"], 1.2)} for r in rows]
     result = {"meta": {"commit": commit, "jax": jax.__version__,
                        "backend": jax.default_backend(),
