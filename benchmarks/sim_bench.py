@@ -312,8 +312,7 @@ def run(args) -> dict:
                  "method": "naive policy -> step -> observe per step; jax: warm calls, median "
                            "of repeats, the environments split over the jax devices, sampled "
                            "in turn with the same on one device, --before's and vmas's; numpy: "
-                           "envs "
-                           "one at a time, numpy_envs_timed of E timed and scaled; vmas: "
+                           "envs one at a time, numpy_envs_timed of E timed and scaled; vmas: "
                            "navigation scenario on CPU, its 2 sub-steps, "
                            f"{args.vmas_threads} torch thread(s)"},
         "throughput": [r._asdict() for r in rows],
