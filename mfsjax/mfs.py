@@ -130,7 +130,7 @@ class MFSConfig:
     plan a DFS with the default t_max can return).
     """
 
-    chunk_steps: int = 0  # HF steps per chunk at most; 0: see chunk_length
+    chunk_steps: int = 0  # HF steps between the points where a chunk may end; 0: see chunk_length
     t_h: int = T_H  # back steps: t_start = t - t_h
     keep_crash_transitions: bool = False  # store the transitions a rewind drops
     search_once_per_window: bool = True
@@ -177,9 +177,11 @@ class MFSConfig:
                "an int >= 1 (a plan's buffer is that long)")
 
     def chunk_length(self, num_envs: int, max_steps: int) -> int:
-        """chunk_steps, or by default a whole episode for one environment (its pause ends a
-        chunk anyway) and 5 steps for more (a paused environment idles until its chunk ends
-        and, with overlap_search, through the next one)."""
+        """The steps between the points where a chunk may end: chunk_steps, or by default a
+        whole episode for one environment (its pause ends a chunk anyway) and 5 steps for more
+        (a paused environment idles until the next such point and, with overlap_search,
+        through the next chunk). A chunk ends at such a point only if some environment is
+        paused there, so a stretch without searches is one chunk."""
         return self.chunk_steps or (max_steps if num_envs == 1 else 5)
 
     def plan_horizon(self, max_steps: int) -> int:
@@ -341,11 +343,11 @@ class RolloutSpec(NamedTuple):
 
 
 class SeedRollout(NamedTuple):
-    """The MFS rollout of one seed. A chunk's loop carries (steps, env_state, obs, key, state);
+    """The MFS rollout of one seed. Its loop carries (steps, env_state, obs, key, state);
     last_episode = cycle + run_ahead is the furthest episode an environment may work on."""
 
     init: Callable  # carry -> MFSState
-    chunk_continues: Callable  # loop, cycle, last_episode -> () bool
+    can_step: Callable  # loop, cycle, last_episode -> () bool
     step: Callable  # loop, ExploreParams, cycle, last_episode, expert_params -> loop
     report: Callable  # loop, cycle, last_episode -> Report
     resolve: Callable  # carry, Decisions -> carry
@@ -360,7 +362,7 @@ def make_seed_rollout(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, 
     spec = RolloutSpec(env, policy, mfs_cfg, num_envs, expert_act,
                        Counter() if traces is None else traces, cycles)
     bind = lambda fn: functools.partial(fn, spec)
-    return SeedRollout(init=bind(init_state), chunk_continues=bind(chunk_continues),
+    return SeedRollout(init=bind(init_state), can_step=bind(can_step),
                        step=bind(step), report=bind(report), resolve=bind(resolve),
                        paused_puzzles=bind(paused_puzzles), finish=bind(finish))
 
@@ -410,19 +412,18 @@ def _status(spec: RolloutSpec, state: MFSState, env_state: EnvState, cycle, last
     return may_start, running, done
 
 
-def chunk_continues(spec: RolloutSpec, loop, cycle, last_episode):
-    """() bool: the chunk goes on: under chunk_length steps, the cycle not complete, and
-    some environment can step."""
-    count, env_state, _, _, state = loop
+def can_step(spec: RolloutSpec, loop, cycle, last_episode):
+    """() bool: the seed can go on: its cycle is not complete and some environment can step
+    (where a chunk ends is `_run_chunk`'s rule)."""
+    _, env_state, _, _, state = loop
     may_start, running, done = _status(spec, state, env_state, cycle, last_episode)
-    chunk_steps = spec.mfs_cfg.chunk_length(spec.num_envs, spec.max_steps)
-    return (count < chunk_steps) & ~jnp.all(done) & jnp.any(may_start | running)
+    return ~jnp.all(done) & jnp.any(may_start | running)
 
 
 def step(spec: RolloutSpec, loop, params, cycle, last_episode, expert_params):
     """One HF step of every environment that may take one (the others stay frozen); a
-    no-op once chunk_continues is False, so that seeds stepped together stop on their own."""
-    proceed = chunk_continues(spec, loop, cycle, last_episode)
+    no-op once can_step is False, so that seeds stepped together stop on their own."""
+    proceed = can_step(spec, loop, cycle, last_episode)
     count, env_state, obs, old_key, state = loop
     key, k_act, k_step = jax.random.split(old_key, 3)
     may_start = _status(spec, state, env_state, cycle, last_episode)[0] & proceed
@@ -730,7 +731,8 @@ def make_mfs(env: NavigationEnv, policy: Callable, mfs_cfg: MFSConfig, num_envs:
     traces = Counter()
     seed = make_seed_rollout(env, policy, mfs_cfg, num_envs, sac.act_mean if expert else None,
                              traces, cycles)
-    chunk = functools.partial(_run_chunk, seed, mfs_cfg.run_ahead, traces)
+    chunk = functools.partial(_run_chunk, seed, mfs_cfg.run_ahead,
+                              mfs_cfg.chunk_length(num_envs, env.cfg.max_steps), traces)
     return MFS(
         seed=seed, init=jax.jit(jax.vmap(seed.init)),
         chunk=carry_jit(chunk, constrain),
@@ -754,21 +756,32 @@ def _finish_stored(finish: Callable, store: Callable, carry: TrainCarry, cycle):
     return carry, trajectory._replace(transitions=transitions, sim=None), counts
 
 
-def _run_chunk(seed: SeedRollout, run_ahead: int, traces: Counter, carry: TrainCarry, cycle,
-               uniform, expert_params):
-    """Up to chunk_length steps of every seed; a seed stops early when its cycle is
-    complete or nothing of it can step. -> carry, Report (S, ...)"""
+def _run_chunk(seed: SeedRollout, run_ahead: int, chunk_length: int, traces: Counter,
+               carry: TrainCarry, cycle, uniform, expert_params):
+    """Steps of every seed until, at a multiple of chunk_length steps, some environment is
+    paused (the host then decides its puzzle), or until no seed can go on; a seed stops on
+    its own when its cycle is complete or nothing of it can step. Running on past a point
+    where nothing is paused is what ending the chunk there and starting the next would do,
+    without the host's round trip. -> carry, Report (S, ...)"""
     traces["chunk"] += 1
     last_episode = cycle + run_ahead
     params = ExploreParams(actor=carry.agent.actor_params, uniform=uniform)
     seeds = lambda fn, *axes: jax.vmap(fn, in_axes=(0,) + axes)
+
+    def goes_on(loop):
+        steps, seed_loop = loop
+        at_point = (steps > 0) & (steps % chunk_length == 0)
+        can_step = seeds(seed.can_step, None, None)(seed_loop, cycle, last_episode)
+        return jnp.any(can_step) & ~(at_point & jnp.any(seed_loop[-1].paused))
+
+    def step(loop):
+        steps, seed_loop = loop
+        return steps + 1, seeds(seed.step, ExploreParams(0, None), None, None, None)(
+            seed_loop, params, cycle, last_episode, expert_params)
+
     loop = (jnp.zeros(carry.key.shape[0], jnp.int32), carry.env_state, carry.obs, carry.key,
             carry.explore)
-    loop = jax.lax.while_loop(
-        lambda loop: jnp.any(seeds(seed.chunk_continues, None, None)(loop, cycle,
-                                                                     last_episode)),
-        lambda loop: seeds(seed.step, ExploreParams(0, None), None, None, None)(
-            loop, params, cycle, last_episode, expert_params), loop)
+    _, loop = jax.lax.while_loop(goes_on, step, (jnp.int32(0), loop))
     _, env_state, obs, key, state = loop
     return (carry.replace(env_state=env_state, obs=obs, key=key, explore=state),
             seeds(seed.report, None, None)(loop, cycle, last_episode))

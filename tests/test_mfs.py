@@ -169,25 +169,34 @@ def trainer():
 
 @pytest.fixture(scope="module")
 def reference(trainer, tmp_path_factory):
-    """The mfs run, with every host decision recorded."""
-    decisions = []
+    """The mfs run, with every host decision and every chunk's end recorded."""
+    decisions, chunks = [], []
 
     def recording(rollout, solver, index, puzzle, horizon):
         answer, counts, last = decide(rollout, solver, index, puzzle, horizon)
         decisions.append((index < TRAIN.num_envs, puzzle, answer))
         return answer, counts, last
 
+    def chunk_recording(carry, cycle, uniform, expert_params):
+        carry, report = trainer.mfs.chunk(carry, cycle, uniform, expert_params)
+        loop = (report.steps, carry.env_state, carry.obs, carry.key, carry.explore)
+        can_step = jax.vmap(trainer.mfs.seed.can_step, in_axes=(0, None, None))(
+            loop, cycle, cycle + MFS_CFG.run_ahead)
+        chunks.append(jax.device_get((report, can_step)))
+        return carry, report
+
     decide = mfs.decide
     run_dir = tmp_path_factory.mktemp("mfs")
+    recorded = trainer._replace(mfs=trainer.mfs._replace(chunk=chunk_recording))
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(mfs, "decide", recording)
         results, carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False,
-                               trainer=trainer, mfs_cfg=MFS_CFG)
-    return results, carry, decisions, run_dir
+                               trainer=recorded, mfs_cfg=MFS_CFG)
+    return results, carry, decisions, run_dir, chunks
 
 
 def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
-    results, carry, decisions, _ = reference
+    results, carry, decisions, _, _ = reference
     stored = TRAIN.cycles * TRAIN.num_envs * SIM.max_steps
     hf, lf, found, solved = (np.zeros(TRAIN.seeds, int) for _ in range(4))
     search = MFS_CFG.search
@@ -225,10 +234,27 @@ def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
         np.mean(lf / (36.0 * (stored + hf))))
 
 
+def test_a_chunk_ends_where_a_search_waits_or_where_its_seeds_cannot_go_on(reference):
+    """A chunk runs on past every multiple of chunk_length steps at which nothing is paused:
+    it ends at one with a paused environment, or where no seed can step (its cycle complete,
+    or every environment paused or done)."""
+    length = MFS_CFG.chunk_length(TRAIN.num_envs, SIM.max_steps)
+    ends = {"paused": 0, "stuck": 0}
+    for report, can_step in reference[4]:
+        if can_step.any():  # a seed could have gone on: a search waits at a chunk point
+            assert report.paused.any() and report.steps.max() % length == 0, report
+            ends["paused"] += 1
+        else:
+            ends["stuck"] += 1
+    # both ends occur, and some chunk ran past a point (a stretch with nothing paused)
+    assert ends["paused"] > 0 and ends["stuck"] > 0, ends
+    assert max(int(report.steps.max()) for report, _ in reference[4]) > length
+
+
 def test_evaluation_never_uses_plans(reference, trainer):
     """The evaluation scores equal a plain loop of env.step under the mean action alone,
     although plans ran during training."""
-    results, carry, _, _ = reference
+    results, carry, _, _, _ = reference
     assert sum(results["plan_transitions"]) > 0
     env, sac = trainer.env, trainer.sac
     episodes = jax.random.split(jax.random.PRNGKey(EVAL_SEED), TRAIN.eval_episodes + 1)
@@ -253,7 +279,7 @@ def test_evaluation_never_uses_plans(reference, trainer):
 
 
 def test_the_mfs_run_is_deterministic_for_a_seed(reference, trainer):
-    results, carry, _, _ = reference
+    results, carry, _, _, _ = reference
     again, carry_again = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer,
                                mfs_cfg=MFS_CFG)
     for key in ("scores", "hf_samples", "lf_samples", "puzzles_found", "puzzles_solved"):
@@ -265,7 +291,7 @@ def test_the_mfs_run_is_deterministic_for_a_seed(reference, trainer):
 
 
 def test_an_interrupted_mfs_run_resumes_exactly(reference, trainer, tmp_path):
-    results, carry, _, _ = reference
+    results, carry, _, _, _ = reference
     train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False, trainer=trainer,
           mfs_cfg=MFS_CFG)
     resumed, carry_resumed = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True,
@@ -276,7 +302,7 @@ def test_an_interrupted_mfs_run_resumes_exactly(reference, trainer, tmp_path):
 
 
 def test_no_recompiles_across_chunks_cycles_and_runs(reference, trainer):
-    _, _, decisions, _ = reference
+    _, _, decisions, _, _ = reference
     assert len(decisions) >= 2  # several chunks with puzzles, each followed by a resolve
     traces = trainer.mfs.traces  # after three runs of several cycles of several chunks each
     assert {"chunk", "finish"} <= set(traces) and any(k.startswith("resolve/") for k in traces)
@@ -285,7 +311,7 @@ def test_no_recompiles_across_chunks_cycles_and_runs(reference, trainer):
 
 
 def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference, trainer):
-    results, carry, _, run_dir = reference
+    results, carry, _, run_dir, _ = reference
     path = Path(results["actor"]["path"])
     assert path == run_dir / "actor.msgpack" and path.is_file()
     assert sorted(p.name for p in run_dir.glob("actor_seed*.msgpack")) == [
