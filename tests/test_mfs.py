@@ -6,6 +6,7 @@ import functools
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -167,6 +168,14 @@ def trainer():
     return mfs_trainer()
 
 
+class Reference(NamedTuple):
+    results: dict
+    carry: object
+    decisions: list  # per decide call: (decided (S, K), PuzzleFlags, Decisions)
+    run_dir: Path
+    chunks: list  # per chunk: (Report, can_step (S,)) as it ended
+
+
 @pytest.fixture(scope="module")
 def reference(trainer, tmp_path_factory):
     """The mfs run, with every host decision and every chunk's end recorded."""
@@ -192,7 +201,7 @@ def reference(trainer, tmp_path_factory):
         patch.setattr(mfs, "decide", recording)
         results, carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False,
                                trainer=recorded, mfs_cfg=MFS_CFG)
-    return results, carry, decisions, run_dir, chunks
+    return Reference(results, carry, decisions, run_dir, chunks)
 
 
 def test_counts_match_the_puzzles_the_host_saw_and_a_second_search(reference):
@@ -240,7 +249,7 @@ def test_a_chunk_ends_where_a_search_waits_or_where_its_seeds_cannot_go_on(refer
     or every environment paused or done)."""
     length = MFS_CFG.chunk_length(TRAIN.num_envs, SIM.max_steps)
     ends = {"paused": 0, "stuck": 0}
-    for report, can_step in reference[4]:
+    for report, can_step in reference.chunks:
         if can_step.any():  # a seed could have gone on: a search waits at a chunk point
             assert report.paused.any() and report.steps.max() % length == 0, report
             ends["paused"] += 1
@@ -248,7 +257,7 @@ def test_a_chunk_ends_where_a_search_waits_or_where_its_seeds_cannot_go_on(refer
             ends["stuck"] += 1
     # both ends occur, and some chunk ran past a point (a stretch with nothing paused)
     assert ends["paused"] > 0 and ends["stuck"] > 0, ends
-    assert max(int(report.steps.max()) for report, _ in reference[4]) > length
+    assert max(int(report.steps.max()) for report, _ in reference.chunks) > length
 
 
 def test_evaluation_never_uses_plans(reference, trainer):
