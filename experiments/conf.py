@@ -13,7 +13,9 @@ the search sees the dep vehicles only, six actions) and `mfs=authors` (what the 
 does beyond it: the fading search gate, windows from the last search's start, a failed
 search retried one step back, the other vehicles frozen in the search, plans run open loop,
 three actions and drop_undo); fields override either (`mfs=authors mfs.search_decay=0`), the
-search's under `mfs.search` (`mfs.search.t_max=400`).
+search's under `mfs.search` (`mfs.search.t_max=400`). The `fidelity` group's presets set
+`train.fidelity`, the levels training runs at (`fidelity=r8_r128`: 8 rays for the first half of
+the cycles, then 128; FIDELITY_PRESETS), which `train.fidelity=[[32,10,1]]` gives directly.
 `-m` sweeps run in parallel
 processes through the joblib launcher (`hydra/launcher=basic` runs them one after another).
 """
@@ -41,6 +43,15 @@ MFS_PRESETS = {
                 "lf_neighbours": "frozen", "open_loop_plans": True,
                 "search": {"n_actions": 3, "drop_undo": True, "prune_visited": False}},
 }
+# train.fidelity presets, [rays, substeps, until] levels (`mfsjax.fidelity`); hf: the sim
+# config's own level throughout
+FIDELITY_PRESETS = {
+    "hf": [],
+    "r32": [[32, 10, 1.0]],
+    "r8_r128": [[8, 10, 0.5], [128, 10, 1.0]],
+    "r32_r128": [[32, 10, 0.5], [128, 10, 1.0]],
+    "lf_r8_r128": [[0, 1, 0.25], [8, 10, 0.5], [128, 10, 1.0]],
+}
 DEFAULT_MFS = "authors"  # the preset that saves more HF samples at SAC's final score
 TOP_LEVEL_TRAIN_FIELDS = ("method", "seed", "seeds")  # TrainConfig fields set at the top level
 
@@ -60,6 +71,8 @@ def _mutable(cls, exclude=()):
         if dataclasses.is_dataclass(f.default):
             node = _mutable(type(f.default))
             fields.append((f.name, node, field(default_factory=node)))
+        elif isinstance(f.default, tuple):  # a list on the command line (train.fidelity)
+            fields.append((f.name, Any, field(default_factory=lambda d=f.default: list(d))))
         else:
             fields.append((f.name, f.type, field(default=f.default)))
     return dataclasses.make_dataclass(cls.__name__ + "Node", fields)
@@ -79,7 +92,7 @@ MFSNode = _mutable(MFSConfig)
 @dataclass
 class RunConfig:
     defaults: list[Any] = field(default_factory=lambda: [
-        "_self_", {"sim": "paper"}, {"agent": "sac"}, {"mfs": DEFAULT_MFS},
+        "_self_", {"sim": "paper"}, {"agent": "sac"}, {"mfs": DEFAULT_MFS}, {"fidelity": "hf"},
         {"experiment": "compare"},
         {"override hydra/launcher": "joblib"}])
     sim: Any = MISSING
@@ -101,6 +114,9 @@ def register() -> ConfigStore:
     cs.store(group="agent", name="sac", node=_mutable(SACConfig))
     for name, fields in MFS_PRESETS.items():
         cs.store(group="mfs", name=name, node=_node(MFSNode, fields))
+    for name, levels in FIDELITY_PRESETS.items():
+        cs.store(group="fidelity", name=name, node={"train": {"fidelity": levels}},
+                 package="_global_")
     for name in EXPERIMENTS:
         module = importlib.import_module(f"experiments.{name}")
         cs.store(group="experiment", name=name, node=module.Config)

@@ -79,3 +79,44 @@ def cost_record(tally: Tally, costs: dict) -> dict:
 def _mean(values: np.ndarray):
     """An int when every seed has the same count (as sac's), else the float mean."""
     return int(values[0]) if (values == values[0]).all() else float(values.mean())
+
+
+class LevelCounts(NamedTuple):
+    """Cumulative transitions per seed at each fidelity level ("<rays>x<substeps>", host side):
+    simulated (every step taken, a search's LF steps under the LF level) and stored."""
+
+    samples: dict  # level -> (S,) int64 simulated
+    stored: dict  # level -> (S,) int64 put in the replay buffer
+
+    @staticmethod
+    def zeros() -> LevelCounts:
+        return LevelCounts({}, {})
+
+    @staticmethod
+    def from_record(record: dict) -> LevelCounts:
+        as_arrays = lambda counts: {name: np.asarray(v, np.int64) for name, v in counts.items()}
+        return LevelCounts(as_arrays(record.get("samples_by_level_per_seed", {})),
+                           as_arrays(record.get("stored_by_level_per_seed", {})))
+
+    def add(self, level: str, samples=0, stored=0) -> LevelCounts:
+        """Counts added at `level` (arrays (S,) or scalars); a zero count adds no level."""
+        grown = lambda counts, value: counts if not np.any(value) else {
+            **counts, level: counts.get(level, 0) + np.asarray(value, np.int64)}
+        return LevelCounts(grown(self.samples, samples), grown(self.stored, stored))
+
+    def record(self) -> dict:
+        """The metrics.jsonl fields: per seed, and the simulated samples' mean over seeds."""
+        per_seed = lambda counts: {name: np.asarray(v).tolist() for name, v in counts.items()}
+        return {"samples_by_level": {name: _mean(np.asarray(v))
+                                     for name, v in self.samples.items()},
+                "samples_by_level_per_seed": per_seed(self.samples),
+                "stored_by_level_per_seed": per_seed(self.stored)}
+
+
+def level_history(history: list[dict], key: str) -> dict:
+    """level -> (epochs, seeds) cumulative counts from the epochs' records' `key` (a
+    LevelCounts record field), 0 before a level's first count."""
+    names = sorted({name for record in history for name in record.get(key, {})})
+    seeds = len(history[-1]["score"]) if history else 0
+    return {name: [record.get(key, {}).get(name, [0] * seeds) for record in history]
+            for name in names}

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mfsjax import mfs, sim
+from mfsjax import fidelity, mfs, sim
 from mfsjax.actors import save_actors
 from mfsjax.devices import make_mesh
 from mfsjax.env import NavigationEnv
@@ -47,7 +47,7 @@ from mfsjax.rollout import (
     sac_explorer,
 )
 from mfsjax.sac import SAC, SACConfig, UpdateMetrics, buffer_add, buffer_init, make_sac
-from mfsjax.tally import Tally, cost_record, sample_costs
+from mfsjax.tally import LevelCounts, Tally, cost_record, level_history, sample_costs
 from mfsjax.validation import ConfigError, checker, is_int, is_real
 
 Array = Any
@@ -80,6 +80,10 @@ class TrainConfig:
     keep_checkpoints: int = 1  # the latest is all resume needs; the buffer is ~105 MB a seed
     c_hf_us: float = 0.0  # C_H, microseconds per HF step for the data cost (0: measured)
     c_lf_us: float = 0.0  # C_L, microseconds per LF step (0: measured)
+    # the levels training runs at, (rays, substeps, until) each (`mfsjax.fidelity`); empty:
+    # the sim config's own level throughout. Evaluation is always on the sim config.
+    fidelity: tuple = ()
+    empty_buffer_at_switch: bool = False  # a level switch starts from an empty replay buffer
 
     def __post_init__(self) -> None:
         _check(self.method in METHODS, "method", self.method, f"one of {METHODS}")
@@ -98,6 +102,9 @@ class TrainConfig:
             value = getattr(self, name)
             _check(is_real(value) and value >= 0, name, value,
                    "a finite number >= 0 (0: measured at start-up)")
+        _check(isinstance(self.empty_buffer_at_switch, bool), "empty_buffer_at_switch",
+               self.empty_buffer_at_switch, "True or False")
+        object.__setattr__(self, "fidelity", fidelity.parse_schedule(self.fidelity, self.cycles))
 
     @property
     def epochs(self) -> int:
@@ -106,11 +113,27 @@ class TrainConfig:
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
 
+    def schedule(self, sim_cfg: sim.SimConfig) -> tuple[fidelity.Level, ...]:
+        """The levels this run trains at, the HF simulator sim_cfg's alone without fidelity."""
+        return fidelity.schedule_of(self.fidelity, sim_cfg.n_laser, sim_cfg.substeps)
+
+
+def level_config(sim_cfg: sim.SimConfig, level: fidelity.Level) -> sim.SimConfig:
+    """The simulator a level trains on: sim_cfg at the level's rays and sub-steps."""
+    return sim_cfg.replace(n_laser=level.rays, substeps=level.substeps)
+
 
 def check_compatible(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
                      mfs_cfg=None):
     """Settings that are valid alone but not together (mfs_cfg: an MFSConfig, for mfs and
     expert; None is the default one)."""
+    for i, level in enumerate(train_cfg.fidelity):
+        try:
+            level_config(sim_cfg, level)
+        except ConfigError as error:
+            field = {"n_laser": "rays", "substeps": "substeps"}.get(error.field, error.field)
+            raise ConfigError("TrainConfig", f"fidelity[{i}].{field}", error.value,
+                              f"{error.allowed} (the simulator's {error.field})") from None
     rows = train_cfg.steps_per_cycle * train_cfg.num_envs * sim_cfg.n_vehicles
     if sac_cfg.buffer_size < rows:
         raise ConfigError("SACConfig", "buffer_size", sac_cfg.buffer_size,
@@ -173,10 +196,11 @@ def make_evaluate(env: NavigationEnv, policy: Callable, episodes: int,
 
 
 class Trainer(NamedTuple):
-    """The jitted, seed-vmapped, sharded pieces of one configuration."""
+    """The jitted, seed-vmapped, sharded pieces of one configuration at one training level
+    (`make_trainers`: one per level of a fidelity schedule, evaluating on the HF simulator)."""
 
     sac: SAC
-    env: NavigationEnv
+    env: NavigationEnv  # the training level's environment
     init: Callable  # keys (S, 2) -> TrainCarry
     rollout_chunk: Callable  # carry, uniform (bool) -> carry, Trajectory (S, T, E, ...): a cycle
     store_chunk: Callable  # carry, Trajectory -> carry with its transitions in the buffer
@@ -186,6 +210,9 @@ class Trainer(NamedTuple):
     shard: Callable  # carry -> the carry placed on the mesh
     mesh: Mesh
     mfs: MFS | None = None  # the MFS rollout (methods mfs and expert), else None
+    # carry, empty (bool) -> carry entering this level: observations made at its rays, and the
+    # replay buffer emptied where empty
+    switch: Callable | None = None
 
 
 def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
@@ -265,18 +292,39 @@ def _one_seed(fn: Callable, in_axes) -> Callable:
     return run
 
 
+def make_trainers(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
+                  devices=None, mfs_cfg=None) -> tuple[Trainer, ...]:
+    """One Trainer per level of the run's fidelity schedule (`TrainConfig.schedule`), a level
+    that comes back sharing the earlier one's; the level-free pieces (init, store, updates,
+    the evaluation on sim_cfg) are the first level's, so each compiles once."""
+    schedule = train_cfg.schedule(sim_cfg)
+    made = {}
+    for level in schedule:
+        if level.name not in made:
+            trainer = make_trainer(train_cfg, sim_cfg, sac_cfg, devices, mfs_cfg, level)
+            if made:
+                first = next(iter(made.values()))
+                trainer = trainer._replace(
+                    sac=first.sac, init=first.init, store_chunk=first.store_chunk,
+                    update_k=first.update_k, evaluate=first.evaluate,
+                    cycle_metrics=first.cycle_metrics, shard=first.shard)
+            made[level.name] = trainer
+    return tuple(made[level.name] for level in schedule)
+
+
 def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
-                 devices=None, mfs_cfg=None) -> Trainer:
-    """mfs_cfg: the MFSConfig of methods mfs and expert (None: the default one)."""
+                 devices=None, mfs_cfg=None, level: fidelity.Level | None = None) -> Trainer:
+    """The trainer that trains at `level` (None: sim_cfg's own) and evaluates on sim_cfg;
+    mfs_cfg: the MFSConfig of methods mfs and expert (None: the default one)."""
     check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
     mfs_cfg = MFSConfig() if mfs_cfg is None else mfs_cfg
-    env = NavigationEnv(sim_cfg)
+    env = NavigationEnv(sim_cfg if level is None else level_config(sim_cfg, level))
     sac = make_sac(sac_cfg, env.obs_dim, env.action_dim)
     seed_axis = SEED_AXIS if train_cfg.seeds > 1 else None  # one seed runs unbatched
     rollout = make_policy_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle,
                                   seed_axis)
-    evaluate_one = make_evaluate(env, eval_policy(sac, sim_cfg), train_cfg.eval_episodes,
-                                 seed_axis)
+    evaluate_one = make_evaluate(NavigationEnv(sim_cfg), eval_policy(sac, sim_cfg),
+                                 train_cfg.eval_episodes, seed_axis)
     mesh = make_mesh(train_cfg.seeds, train_cfg.num_envs, devices)
     num_envs, n = train_cfg.num_envs, sim_cfg.n_vehicles
     # the MFS functions constrain their carry like the others (`sharding` is set below)
@@ -304,7 +352,18 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
         cycle_metrics=seeded(functools.partial(_cycle_metrics_seed, episodes),
                              carry_out=False),
         shard=lambda carry: jax.device_put(carry, sharding),
-        mesh=mesh, mfs=mfs_rollout)
+        mesh=mesh, mfs=mfs_rollout,
+        switch=carry_jit(jax.vmap(functools.partial(_switch_seed, env), in_axes=(0, None)),
+                         constrain))
+
+
+def _switch_seed(env: NavigationEnv, carry: TrainCarry, empty) -> TrainCarry:
+    """One seed's carry entering env's level: its observations made again at env's rays (the
+    scenes carry over), and its replay buffer emptied where empty."""
+    obs = jax.vmap(lambda state: sim.observe(state, env.cfg))(carry.env_state.sim)
+    buffer = carry.buffer.replace(position=jnp.where(empty, 0, carry.buffer.position),
+                                  size=jnp.where(empty, 0, carry.buffer.size))
+    return carry.replace(obs=obs, buffer=buffer)
 
 
 def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC, mfs_cfg: MFSConfig,
@@ -451,9 +510,42 @@ def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_m
     }
 
 
+class Levels(NamedTuple):
+    """A run's fidelity schedule, each level with its trainer and explorer (host side)."""
+
+    schedule: tuple[fidelity.Level, ...]
+    trainers: tuple[Trainer, ...]
+    explorers: tuple[Explorer, ...]
+    cycles: int  # the run's
+    lf: str  # the level the searches' LF steps count under
+
+    def at(self, cycle: int) -> int:
+        """The schedule index of the level training cycle `cycle`."""
+        return fidelity.level_index(self.schedule, self.cycles, cycle)
+
+    def close(self) -> None:
+        for explorer in self.explorers:
+            explorer.close()
+
+
+def make_levels(trainers: tuple[Trainer, ...], train_cfg: TrainConfig, sim_cfg: sim.SimConfig,
+                mfs_cfg: MFSConfig, sac_cfg: SACConfig) -> Levels:
+    """The run's Levels: one explorer per distinct trainer, initialised."""
+    made = {}
+    for trainer in trainers:
+        if id(trainer) not in made:
+            made[id(trainer)] = EXPLORERS[train_cfg.method](trainer, train_cfg, sim_cfg, mfs_cfg,
+                                                            sac_cfg)
+            made[id(trainer)].init()
+    lf = sim_cfg.lf()
+    return Levels(schedule=train_cfg.schedule(sim_cfg), trainers=trainers,
+                  explorers=tuple(made[id(t)] for t in trainers), cycles=train_cfg.cycles,
+                  lf=fidelity.level_name(lf.n_laser, lf.substeps))
+
+
 def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
           run_dir: Path | None = None, resume: bool = False, stop_after: int | None = None,
-          progress: bool = True, trainer: Trainer | None = None,
+          progress: bool = True, trainer: Trainer | tuple[Trainer, ...] | None = None,
           mfs_cfg: MFSConfig | None = None) -> tuple[dict, TrainCarry]:
     """Train `train_cfg.seeds` seeds together; returns (results dict, final TrainCarry).
 
@@ -462,6 +554,7 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     in actor.msgpack, the file method=expert loads as its expert. resume continues from the
     latest checkpoint there to exactly the uninterrupted result; stop_after ends this call
     after that many epochs in total (a checkpoint is saved), as a job with a time limit would.
+    trainer: `make_trainers`' (one Trainer for a run with one level), None: made here.
     mfs_cfg: the `mfsjax.mfs.MFSConfig` of methods mfs and expert (None: the default one).
     """
     mfs_cfg = MFSConfig() if mfs_cfg is None else mfs_cfg
@@ -469,15 +562,15 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     if resume and run_dir is None:
         raise ConfigError("", "resume", resume, "with a run directory to resume from")
     started = time.perf_counter()
-    trainer = trainer or make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
-    _check_trainer(trainer, mfs_cfg)
-    explorer = EXPLORERS[train_cfg.method](trainer, train_cfg, sim_cfg, mfs_cfg, sac_cfg)
-    explorer.init()
+    trainers = _trainers(trainer, train_cfg, sim_cfg, sac_cfg, mfs_cfg)
+    levels = make_levels(trainers, train_cfg, sim_cfg, mfs_cfg, sac_cfg)
+    trainer = trainers[0]  # its init and evaluation serve every level
     costs = sample_costs(sim_cfg, train_cfg.c_hf_us, train_cfg.c_lf_us)
     store = CheckpointStore(run_dir, train_cfg.keep_checkpoints) if run_dir else None
     meta = {"config": _config_record(train_cfg, sim_cfg, sac_cfg, mfs_cfg)}
     carry, history, start_epoch, tally = _restore_or_init(trainer, train_cfg, store, meta,
                                                           resume)
+    by_level = LevelCounts.from_record(history[-1]) if history else LevelCounts.zeros()
     wall_before = history[-1]["wall_time_s"] if history else 0.0
     clock = lambda: wall_before + time.perf_counter() - started
     if run_dir:
@@ -488,21 +581,40 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     eval_metrics = None
     try:
         for epoch in range(start_epoch + 1, last_epoch + 1):
-            carry, tally, eval_metrics, record = _run_epoch(trainer, explorer, train_cfg, sac_cfg,
-                                                            carry, epoch, tally, costs, clock, bar)
+            carry, tally, by_level, eval_metrics, record = _run_epoch(
+                levels, train_cfg, sac_cfg, carry, epoch, tally, by_level, costs, clock, bar)
             history.append(record)
             _report_epoch(bar, record, run_dir)
             if store and _checkpoint_due(train_cfg, epoch, last_epoch):
                 store.save(epoch, carry, {**meta, "epoch": epoch, "history": history})
     finally:
         bar.close()
-        explorer.close()
+        levels.close()
         if store:
             store.close()
     if eval_metrics is None:  # resumed at the end: evaluate the restored policy again
         eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
     return _summary(train_cfg, sim_cfg, trainer, history, eval_metrics, naive, costs, carry,
                     run_dir), carry
+
+
+def _trainers(trainer, train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
+              mfs_cfg: MFSConfig) -> tuple[Trainer, ...]:
+    """The trainers passed in (one per level of the schedule; a lone Trainer for a run of
+    one level), checked, or made."""
+    if trainer is None:
+        return make_trainers(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
+    trainers = (trainer,) if isinstance(trainer, Trainer) else tuple(trainer)
+    schedule = train_cfg.schedule(sim_cfg)
+    if len(trainers) != len(schedule):
+        raise ValueError(f"{len(trainers)} trainers for a schedule of {len(schedule)} levels "
+                         f"({[level.name for level in schedule]}): pass make_trainers' output")
+    for t, level in zip(trainers, schedule):
+        _check_trainer(t, mfs_cfg)
+        if (t.env.cfg.n_laser, t.env.cfg.substeps) != (level.rays, level.substeps):
+            raise ValueError(f"a trainer at {t.env.cfg.n_laser} rays and {t.env.cfg.substeps} "
+                             f"sub-steps for the schedule's level {level.name}")
+    return trainers
 
 
 def _check_trainer(trainer: Trainer, mfs_cfg: MFSConfig) -> None:
@@ -528,34 +640,73 @@ def _restore_or_init(trainer: Trainer, train_cfg: TrainConfig, store, meta: dict
     return carry, history, saved["epoch"], tally
 
 
-def _run_epoch(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
-               sac_cfg: SACConfig, carry: TrainCarry, epoch: int, tally: Tally, costs: dict,
-               clock: Callable, bar):
-    """Epoch `epoch` (counted from 1): its eval_every cycles, then the evaluation -> carry,
-    tally, EvalMetrics, the epoch's metrics.jsonl record (clock() -> its wall time)."""
+def _enter(levels: Levels, train_cfg: TrainConfig, carry: TrainCarry, cycle: int):
+    """The carry for cycle `cycle`: switched to its level (`Trainer.switch`) where the
+    previous cycle trained at another -> carry, that level's index."""
+    index = levels.at(cycle)
+    if cycle > 0 and levels.schedule[levels.at(cycle - 1)].name != levels.schedule[index].name:
+        carry = levels.trainers[index].switch(carry, jnp.asarray(train_cfg.empty_buffer_at_switch))
+    return carry, index
+
+
+def _stored(carry: TrainCarry, train_cfg: TrainConfig) -> np.ndarray:
+    """(S,) transitions stored per seed so far (each environment step of every vehicle)."""
+    return np.asarray(carry.env_steps, np.int64) * train_cfg.num_envs
+
+
+def _count(by_level: LevelCounts, levels: Levels, index: int, before: Tally, after: Tally,
+           stored_before: np.ndarray, stored_after: np.ndarray) -> LevelCounts:
+    """by_level with what ran between two tallies at schedule level `index` added: its
+    training steps and stored transitions, and the searches' LF steps under the LF level."""
+    name = levels.schedule[index].name
+    by_level = by_level.add(name, samples=after.hf_samples - before.hf_samples,
+                            stored=stored_after - stored_before)
+    return by_level.add(levels.lf, samples=after.lf_samples - before.lf_samples)
+
+
+def _run_epoch(levels: Levels, train_cfg: TrainConfig, sac_cfg: SACConfig, carry: TrainCarry,
+               epoch: int, tally: Tally, by_level: LevelCounts, costs: dict, clock: Callable,
+               bar):
+    """Epoch `epoch` (counted from 1): its eval_every cycles, each at its level of the
+    schedule, then the evaluation on the HF simulator -> carry, tally, by_level, EvalMetrics,
+    the epoch's metrics.jsonl record (clock() -> its wall time)."""
     first_cycle = (epoch - 1) * train_cfg.eval_every
-    if explorer.run_epoch is not None:  # the whole epoch on the device, one host wait
+    cycles = range(first_cycle, first_cycle + train_cfg.eval_every)
+    indices = {levels.at(cycle) for cycle in cycles}
+    explorer = levels.explorers[min(indices)]
+    if len(indices) == 1 and explorer.run_epoch is not None:  # on the device, one host wait
+        carry, index = _enter(levels, train_cfg, carry, first_cycle)
+        before, stored_before = tally, _stored(carry, train_cfg)
         carry, tally, outputs = explorer.run_epoch(carry, tally)
         host = jax.device_get(outputs)
         raise_if_nonfinite_epoch(host, first_cycle)
-        cycles = range(train_cfg.eval_every)
-        cycle_records = [jax.tree.map(lambda x: x[i], host.cycle_metrics) for i in cycles]
+        by_level = _count(by_level, levels, index, before, tally, stored_before,
+                          _stored(carry, train_cfg))
+        done = range(train_cfg.eval_every)
+        cycle_records = [jax.tree.map(lambda x: x[i], host.cycle_metrics) for i in done]
         update_records = [] if host.update_metrics is None else [
-            jax.tree.map(lambda x: x[i], host.update_metrics) for i in cycles if host.warm[i]]
+            jax.tree.map(lambda x: x[i], host.update_metrics) for i in done if host.warm[i]]
         bar.update(train_cfg.eval_every)
     else:
         cycle_records, update_records = [], []
-        for cycle in range(first_cycle, first_cycle + train_cfg.eval_every):
+        for cycle in cycles:
+            carry, index = _enter(levels, train_cfg, carry, cycle)
+            before, stored_before = tally, _stored(carry, train_cfg)
             carry, tally, cycle_metrics, update_metrics = _run_cycle(
-                trainer, explorer, train_cfg, sac_cfg, carry, cycle, tally)
+                levels.trainers[index], levels.explorers[index], train_cfg, sac_cfg, carry,
+                cycle, tally)
+            by_level = _count(by_level, levels, index, before, tally, stored_before,
+                              _stored(carry, train_cfg))
             cycle_records.append(cycle_metrics)
             if update_metrics is not None:
                 update_records.append(update_metrics)
             bar.update(1)
-    eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
+    eval_metrics = levels.trainers[0].evaluate(carry.agent.actor_params, False)
+    level = levels.schedule[levels.at(cycles[-1])].name
     record = _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_records,
-                           update_records, clock(), cost_record(tally, costs))
-    return carry, tally, eval_metrics, record
+                           update_records, clock(), {**cost_record(tally, costs),
+                                                     "level": level, **by_level.record()})
+    return carry, tally, by_level, eval_metrics, record
 
 
 def _run_cycle(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
@@ -635,6 +786,11 @@ def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],
         "eval_episodes": train_cfg.eval_episodes,
         "wall_time_s": history[-1]["wall_time_s"] if history else 0.0,
         "reward": reward_settings(sim_cfg),
+        "fidelity": [list(level) for level in train_cfg.schedule(sim_cfg)],
+        "hf_level": fidelity.level_name(sim_cfg.n_laser, sim_cfg.substeps),
+        "level_by_epoch": [h.get("level") for h in history],
+        "samples_by_level": level_history(history, "samples_by_level_per_seed"),
+        "stored_by_level": level_history(history, "stored_by_level_per_seed"),
     }
 
 
@@ -652,7 +808,8 @@ def _resume_settings(config: dict) -> dict:
     not the cycles with a search gate, which fades over them)."""
     mfs_cfg = config.get("mfs", {})
     gated = mfs_cfg.get("search_decay", 0) > 0 and mfs_cfg.get("search_fade", "cycle") == "cycle"
-    free = ("checkpoint_every", "keep_checkpoints") + (() if gated else ("cycles",))
+    scheduled = bool(config["train"].get("fidelity"))  # its levels end at fractions of cycles
+    free = ("checkpoint_every", "keep_checkpoints") + (() if gated or scheduled else ("cycles",))
     train = {k: v for k, v in config["train"].items() if k not in free}
     speed = ("workers", "parallel_min")  # how the searches run, not what they find
     mfs = {k: v for k, v in mfs_cfg.items() if k not in speed}
