@@ -179,7 +179,9 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
             "crashes_per_episode": result["crashes_per_episode"],
             "wall_time_s": result["wall_time_s"],
             "epochs": result["epochs"], "scores": result["scores"],
-            "scores_unshaped": result["scores_unshaped"], "hf_samples_by_epoch": hf.tolist()}
+            "scores_unshaped": result["scores_unshaped"], "hf_samples_by_epoch": hf.tolist(),
+            **{name: result[name] for name in ("fidelity", "hf_level", "level_by_epoch",
+                                               "samples_by_level", "stored_by_level")}}
     per_epoch = base.eval_every * base.steps_per_cycle * base.num_envs
     first = next(iter(runs.values()))
     return {"methods": methods,
@@ -189,7 +191,9 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
                          "steps_per_cycle": base.steps_per_cycle,
                          "updates_per_cycle": base.updates_per_cycle,
                          "eval_every": base.eval_every, "num_envs": base.num_envs,
-                         "n_vehicles": sim_cfg.n_vehicles, "n_laser": sim_cfg.n_laser},
+                         "n_vehicles": sim_cfg.n_vehicles, "n_laser": sim_cfg.n_laser,
+                         "fidelity": [list(level) for level in base.fidelity],
+                         "empty_buffer_at_switch": base.empty_buffer_at_switch},
             "paper": {**PAPER, "saving": {str(k): v for k, v in PAPER["saving"].items()}}}
 
 
