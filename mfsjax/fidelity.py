@@ -61,9 +61,11 @@ def parse_level(value, index: int) -> Level:
         raise ConfigError("TrainConfig", field, value, "[rays, substeps, until]")
     rays, substeps, until = value
     if not (is_int(rays) and rays >= 0):
-        raise ConfigError("TrainConfig", f"{field}.rays", rays, "an int >= 0")
+        raise ConfigError("TrainConfig", f"{field}.rays", rays,
+                          "an int >= 0, as SimConfig.n_laser allows")
     if not (is_int(substeps) and substeps >= 1):
-        raise ConfigError("TrainConfig", f"{field}.substeps", substeps, "an int >= 1")
+        raise ConfigError("TrainConfig", f"{field}.substeps", substeps,
+                          "an int >= 1, as SimConfig.substeps allows")
     if not (is_real(until) and 0 < until <= 1):
         raise ConfigError("TrainConfig", f"{field}.until", until,
                           "a fraction of the run's cycles in (0, 1]")

@@ -127,13 +127,6 @@ def check_compatible(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SA
                      mfs_cfg=None):
     """Settings that are valid alone but not together (mfs_cfg: an MFSConfig, for mfs and
     expert; None is the default one)."""
-    for i, level in enumerate(train_cfg.fidelity):
-        try:
-            level_config(sim_cfg, level)
-        except ConfigError as error:
-            field = {"n_laser": "rays", "substeps": "substeps"}.get(error.field, error.field)
-            raise ConfigError("TrainConfig", f"fidelity[{i}].{field}", error.value,
-                              f"{error.allowed} (the simulator's {error.field})") from None
     rows = train_cfg.steps_per_cycle * train_cfg.num_envs * sim_cfg.n_vehicles
     if sac_cfg.buffer_size < rows:
         raise ConfigError("SACConfig", "buffer_size", sac_cfg.buffer_size,
