@@ -85,11 +85,13 @@ def hf_to_reach(scores, hf, threshold):
     return np.where(reached.any(axis=0), at_first, np.inf)
 
 
-def saving(sac_scores, sac_hf, scores, hf, fraction):
-    """1 - HF samples the method needs / SAC needs to reach fraction x SAC's final mean score:
-    -inf where the method never reaches it, nan where SAC does not (a negative final score
-    with fraction < 1). Arrays (epochs, ..., seeds)."""
-    threshold = fraction * np.mean(np.asarray(sac_scores)[-1], axis=-1)
+def saving(sac_scores, sac_hf, scores, hf, fraction, threshold=None):
+    """1 - HF samples the method needs / SAC needs to reach fraction x SAC's final mean score
+    (or a fixed `threshold` score): -inf where the method never reaches it, nan where SAC does
+    not (a negative final score with fraction < 1). Arrays (epochs, ..., seeds); any other
+    count of the same shape (a data cost) may stand for the HF samples."""
+    if threshold is None:
+        threshold = fraction * np.mean(np.asarray(sac_scores)[-1], axis=-1)
     hf_sac = hf_to_reach(sac_scores, sac_hf, threshold)
     with np.errstate(invalid="ignore"):
         ratio = hf_to_reach(scores, hf, threshold) / hf_sac
@@ -97,9 +99,10 @@ def saving(sac_scores, sac_hf, scores, hf, fraction):
 
 
 def bootstrap_saving(sac_scores, sac_hf, scores, hf, fraction: float, resamples: int,
-                     confidence: float = 0.95, seed: int = 0) -> dict:
-    """The saving at `fraction` and its percentile interval over seed resamples (of those in
-    which SAC reaches the threshold); None stands for -inf (not reached) or undefined.
+                     confidence: float = 0.95, seed: int = 0, threshold=None) -> dict:
+    """The saving at `fraction` (or at a fixed `threshold` score) and its percentile interval
+    over seed resamples (of those in which SAC reaches the threshold); None stands for -inf
+    (not reached) or undefined.
 
     sac_scores, sac_hf: (epochs, seeds_sac); scores, hf: (epochs, seeds) of the method.
     """
@@ -108,17 +111,19 @@ def bootstrap_saving(sac_scores, sac_hf, scores, hf, fraction: float, resamples:
     rng = np.random.default_rng(seed)
     i = rng.integers(sac_scores.shape[1], size=(resamples, sac_scores.shape[1]))
     j = rng.integers(scores.shape[1], size=(resamples, scores.shape[1]))
-    samples = saving(sac_scores[:, i], sac_hf[:, i], scores[:, j], hf[:, j], fraction)
+    samples = saving(sac_scores[:, i], sac_hf[:, i], scores[:, j], hf[:, j], fraction,
+                     threshold)
     defined = ~np.isnan(samples)
     tail = (1 - confidence) / 2
     low, high = (np.quantile(samples[defined], [tail, 1 - tail], method="inverted_cdf")
                  if defined.any() else (np.nan, np.nan))
     finite = lambda x: float(x) if math.isfinite(x) else None
-    threshold = fraction * sac_scores[-1].mean()
+    fixed = threshold
+    threshold = fraction * sac_scores[-1].mean() if fixed is None else fixed
     return {"fraction": fraction, "threshold": float(threshold),
             "hf_sac": finite(hf_to_reach(sac_scores, sac_hf, threshold)),
             "hf_method": finite(hf_to_reach(scores, hf, threshold)),
-            "saving": finite(saving(sac_scores, sac_hf, scores, hf, fraction)),
+            "saving": finite(saving(sac_scores, sac_hf, scores, hf, fraction, fixed)),
             "low": finite(low), "high": finite(high),
             "reached_fraction": float(np.isfinite(samples[defined]).mean()) if defined.any()
             else None, "defined_fraction": float(defined.mean()), "resamples": resamples,
@@ -181,7 +186,8 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
             "epochs": result["epochs"], "scores": result["scores"],
             "scores_unshaped": result["scores_unshaped"], "hf_samples_by_epoch": hf.tolist(),
             **{name: result[name] for name in ("fidelity", "hf_level", "level_by_epoch",
-                                               "samples_by_level", "stored_by_level")}}
+                                               "samples_by_level", "stored_by_level",
+                                               "wall_time_by_epoch")}}
     per_epoch = base.eval_every * base.steps_per_cycle * base.num_envs
     first = next(iter(runs.values()))
     return {"methods": methods,

@@ -37,10 +37,11 @@ def _finite(x) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _savings(scores, hf, groups_a, groups_b, fraction: float) -> np.ndarray:
+def _savings(scores, hf, groups_a, groups_b, fraction: float, threshold=None) -> np.ndarray:
     """The saving of group b against group a (as sac) for each row of seed indices."""
     parts = [saving(scores[:, groups_a[k:k + CHUNK]], hf[:, groups_a[k:k + CHUNK]],
-                    scores[:, groups_b[k:k + CHUNK]], hf[:, groups_b[k:k + CHUNK]], fraction)
+                    scores[:, groups_b[k:k + CHUNK]], hf[:, groups_b[k:k + CHUNK]], fraction,
+                    threshold)
              for k in range(0, len(groups_a), CHUNK)]
     samples = np.concatenate(parts)
     return samples[~np.isnan(samples)]  # drop draws whose "sac" never reaches the threshold
@@ -58,17 +59,19 @@ def _null_range(samples: np.ndarray, confidence: float) -> tuple[float | None, f
 
 
 def permutation_test(sac_scores, sac_hf, scores, hf, fraction: float, draws: int = 10_000,
-                     confidence: float = 0.95, seed: int = 0) -> dict:
-    """The saving at `fraction`, its one-sided permutation p-value and the central range of
-    the savings under shuffled labels. Arrays (epochs, seeds); the groups may differ in size."""
+                     confidence: float = 0.95, seed: int = 0, threshold=None) -> dict:
+    """The saving at `fraction` (or at a fixed `threshold` score), its one-sided permutation
+    p-value and the central range of the savings under shuffled labels. Arrays (epochs,
+    seeds); the groups may differ in size."""
     sac_scores, sac_hf, scores, hf = (np.asarray(a, float) for a in (sac_scores, sac_hf,
                                                                      scores, hf))
     n_sac = sac_scores.shape[1]
     pooled_scores = np.concatenate([sac_scores, scores], axis=1)
     pooled_hf = np.concatenate([sac_hf, hf], axis=1)
     order = _shuffles(draws, pooled_scores.shape[1], seed)
-    null = _savings(pooled_scores, pooled_hf, order[:, :n_sac], order[:, n_sac:], fraction)
-    observed = float(saving(sac_scores, sac_hf, scores, hf, fraction))
+    null = _savings(pooled_scores, pooled_hf, order[:, :n_sac], order[:, n_sac:], fraction,
+                    threshold)
+    observed = float(saving(sac_scores, sac_hf, scores, hf, fraction, threshold))
     low, high = _null_range(null, confidence)
     return {"fraction": fraction, "saving": _finite(observed),
             "p_value": float((1 + np.sum(null >= observed)) / (1 + len(null))),
