@@ -18,16 +18,20 @@ from pathlib import Path
 
 from experiments.data_cost import check_arguments, resummarise
 from experiments.tables import markdown_table
+from mfsjax.fidelity import COST_MODELS
 
 
-def rows(path: Path, fractions, resamples: int) -> list[list[str]]:
+def rows(path: Path, fractions, resamples: int, cost: str | None = None) -> list[list[str]]:
+    """A line per non-sac method; cost: the saved data cost under that model (cost=paper, ...)
+    in place of the simulated HF samples."""
     results = resummarise(json.loads(path.read_text()), fractions, resamples)
     fmt = lambda x, spec=".1%": "-" if x is None else format(x, spec)
     saved = lambda r: f"{fmt(r['saving'])} [{fmt(r['low'])}, {fmt(r['high'])}]"
     lines = []
     for method, m in results["methods"].items():
         kinds = results["savings"].get(method, {})
-        simulated, stored = kinds.get("score", []), kinds.get("score, stored samples", [])
+        simulated = kinds.get("score" if cost is None else f"score, cost={cost}", [])
+        stored = kinds.get("score, stored samples", [])
         lines.append([
             path.stem, method, f"{m['final_score']:.1f} +- {m['final_score_std']:.1f}",
             *(f"{saved(a)} / {saved(b)}" for a, b in zip(simulated, stored)),
@@ -72,14 +76,19 @@ def main(argv=None) -> None:
     parser.add_argument("--fractions", type=float, nargs="+", default=[1.0, 0.9])
     parser.add_argument("--resamples", type=int, default=10_000)
     parser.add_argument("--plot", type=Path, default=None, help="a PNG of the curves")
+    parser.add_argument("--cost", choices=COST_MODELS, default=None,
+                        help="the data cost saved under this model instead of the HF samples "
+                             "simulated (mfsjax.fidelity)")
     args = parser.parse_args(argv)
     check_arguments(parser, args.results, args.fractions)
+    first = "simulated" if args.cost is None else f"cost={args.cost}"
     header = ["run", "method", "final score",
-              *(f"saved at {f:.0%} (simulated / stored)" for f in args.fractions),
+              *(f"saved at {f:.0%} ({first} / stored)" for f in args.fractions),
               "LF samples (ours / as authors)", "puzzles found / gated out / solved",
               "eval reaches / crashes"]
     print(markdown_table(header, [line for path in args.results
-                                  for line in rows(path, args.fractions, args.resamples)]))
+                                  for line in rows(path, args.fractions, args.resamples,
+                                                   args.cost)]))
     if args.plot:
         plot(args.results, args.plot)
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from experiments.conf import ExperimentConfig, to_dataclass, train_config
 from experiments.tables import markdown_table
+from mfsjax.fidelity import COST_MODELS, PAPER_MODEL_NOTE, data_cost, level_costs, level_name
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
@@ -41,6 +42,8 @@ from mfsjax.validation import require_all
 
 PAPER = {"sac_final_score": 224.3, "saving": {1.0: 0.230, 0.9: 0.221}, "threshold_90": 201.9,
          "lf_samples": 1936.0, "hf_samples": 100_000, "lf_cost_share_ratio36": 5.4e-4}
+PRINTED_KINDS = ("score", "score, stored samples", "score, cost=paper")
+MEASURED = Path(__file__).resolve().parents[1] / "docs/results/fidelity_cost.json"
 SAVING_KINDS = {  # kind -> (the score in a run's results, the HF count: simulated or stored)
     "score": ("scores", "hf_samples_by_seed"),
     "score_unshaped": ("scores_unshaped", "hf_samples_by_seed"),
@@ -190,8 +193,11 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
                                                "wall_time_by_epoch")}}
     per_epoch = base.eval_every * base.steps_per_cycle * base.num_envs
     first = next(iter(runs.values()))
+    measured = measured_costs()
     return {"methods": methods,
-            "savings": savings(runs, per_epoch, exp.fractions, exp.resamples, exp.confidence),
+            "savings": savings(runs, per_epoch, exp.fractions, exp.resamples, exp.confidence,
+                               sim_cfg.n_laser, measured),
+            "cost_models": {"paper": PAPER_MODEL_NOTE, "measured_us_per_transition": measured},
             "naive": first["naive"],
             "protocol": {"seeds": base.seeds, "cycles": base.cycles,
                          "steps_per_cycle": base.steps_per_cycle,
@@ -203,18 +209,58 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
             "paper": {**PAPER, "saving": {str(k): v for k, v in PAPER["saving"].items()}}}
 
 
-def savings(runs: dict, per_epoch: int, fractions, resamples: int, confidence: float) -> dict:
+def measured_costs(path: Path = MEASURED) -> dict[str, float] | None:
+    """level -> our simulator's microseconds per transition (fidelity_cost's cost part, as
+    committed), for cost=measured; None where no such file is."""
+    if not path.exists():
+        return None
+    rows = json.loads(path.read_text())["cost"]
+    return {level_name(r["n_laser"], r["substeps"]): r["jax_us_per_transition"] for r in rows}
+
+
+def cost_models(measured) -> tuple[str, ...]:
+    """The cost models that can be computed: measured only with its table."""
+    return tuple(m for m in COST_MODELS if m != "measured" or measured is not None)
+
+
+def samples_by_level(run: dict, n_laser: int) -> tuple[dict, str]:
+    """A method's (epochs, seeds) samples by level and its HF level's name; a run from before
+    fidelity levels simulated its HF samples at n_laser x 10 (and its LF steps are not kept by
+    epoch: they are left out)."""
+    hf_level = run.get("hf_level", level_name(n_laser, 10))
+    by_level = run.get("samples_by_level") or {
+        hf_level: run.get("hf_samples_by_seed", run.get("hf_samples_by_epoch"))}
+    return {name: np.asarray(v, float) for name, v in by_level.items()}, hf_level
+
+
+def cost_by_epoch(run: dict, n_laser: int, model: str, measured=None) -> np.ndarray:
+    """(epochs, seeds) a method's cumulative data cost under `model` (`mfsjax.fidelity`), in
+    HF-sample equivalents."""
+    by_level, hf_level = samples_by_level(run, n_laser)
+    return data_cost(by_level, level_costs(model, by_level, hf_level, measured))
+
+
+def savings(runs: dict, per_epoch: int, fractions, resamples: int, confidence: float,
+            n_laser: int = 128, measured=None) -> dict:
     """method -> kind -> [bootstrap_saving vs sac at each fraction] for every method but sac
     (empty without sac). runs: method -> scores, scores_unshaped, hf_samples_by_seed and
-    epochs, per epoch (and seed); per_epoch: HF samples stored per epoch."""
+    epochs, per epoch (and seed); per_epoch: HF samples stored per epoch. The kinds are
+    SAVING_KINDS' and the data cost under each cost model ("score, cost=paper"; n_laser: the
+    HF level's rays, measured: `measured_costs`)."""
     if "sac" not in runs:
         return {}
     stored = lambda run: np.outer(run["epochs"], np.ones(np.shape(run["scores"])[1])) * per_epoch
-    counted = {m: {**run, "stored_by_seed": stored(run)} for m, run in runs.items()}
+    models = cost_models(measured)
+    counted = {m: {**run, "stored_by_seed": stored(run),
+                   **{f"cost={model}": cost_by_epoch(run, n_laser, model, measured)
+                      for model in models}}
+               for m, run in runs.items()}
+    kinds = {**SAVING_KINDS, **{f"score, cost={model}": ("scores", f"cost={model}")
+                                for model in models}}
     sac = counted["sac"]
     return {method: {kind: [bootstrap_saving(sac[key], sac[hf], run[key], run[hf], f, resamples,
                                              confidence) for f in fractions]
-                     for kind, (key, hf) in SAVING_KINDS.items()}
+                     for kind, (key, hf) in kinds.items()}
             for method, run in counted.items() if method != "sac"}
 
 
@@ -225,7 +271,10 @@ def resummarise(results: dict, fractions, resamples: int = 10_000,
     runs = {m: {**r, "hf_samples_by_seed": r["hf_samples_by_epoch"]}
             for m, r in results["methods"].items()}
     per_epoch = p["eval_every"] * p["steps_per_cycle"] * p["num_envs"]
-    return {**results, "savings": savings(runs, per_epoch, fractions, resamples, confidence)}
+    measured = measured_costs()
+    return {**results, "savings": savings(runs, per_epoch, fractions, resamples, confidence,
+                                          p["n_laser"], measured),
+            "cost_models": {"paper": PAPER_MODEL_NOTE, "measured_us_per_transition": measured}}
 
 
 def _final(value):
@@ -264,6 +313,8 @@ def tables(results: dict) -> str:
     save_lines = []
     for method, kinds in results["savings"].items():
         for kind, rows in kinds.items():
+            if kind not in PRINTED_KINDS:
+                continue
             for r in rows:
                 paper_saving = paper["saving"].get(str(r["fraction"])) if kind == "score" else None
                 save_lines.append([
@@ -274,7 +325,8 @@ def tables(results: dict) -> str:
                     fmt(paper_saving, ".1%")])
     if save_lines:
         parts += ["HF samples saved vs sac (reached: share of resamples where the method "
-                  "reaches the threshold)", markdown_table(save_header, save_lines)]
+                  "reaches the threshold; the other cost models are in results.json)",
+                  markdown_table(save_header, save_lines), f"cost=paper: {PAPER_MODEL_NOTE}"]
     return "\n".join(parts)
 
 

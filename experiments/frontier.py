@@ -26,7 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.data_cost import bootstrap_saving, hf_to_reach
+from experiments.data_cost import (
+    MEASURED,
+    bootstrap_saving,
+    cost_models,
+    hf_to_reach,
+    measured_costs,
+    samples_by_level,
+)
 from experiments.significance import permutation_test
 from experiments.tables import markdown_table
 from mfsjax.fidelity import COST_MODELS, PAPER_MODEL_NOTE, data_cost, level_costs, level_name
@@ -35,16 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "docs/results/sac.json"  # the 20-update SAC: the threshold and the yardstick
 RUNS = [REFERENCE, ROOT / "docs/results/updates40.json",
         *sorted((ROOT / "docs/results/frontier").glob("*.json"))]
-MEASURED = ROOT / "docs/results/fidelity_cost.json"  # experiment=fidelity_cost's cost part
 GOAL = {"sac20": 0.15, "tuned": 0.30, "p": 0.05}  # cost ratios at most, permutation p below
-
-
-def measured_costs(path: Path = MEASURED) -> dict[str, float] | None:
-    """level -> our simulator's microseconds per transition, from fidelity_cost's results."""
-    if not path.exists():
-        return None
-    rows = json.loads(path.read_text())["cost"]
-    return {level_name(r["n_laser"], r["substeps"]): r["jax_us_per_transition"] for r in rows}
 
 
 def describe(fidelity: list, hf_level: str) -> str:
@@ -65,8 +63,7 @@ def points(paths) -> list[dict]:
         protocol = results["protocol"]
         for method, m in results["methods"].items():
             scores = np.asarray(m["scores"], float)
-            hf_level = m.get("hf_level", level_name(protocol["n_laser"], 10))
-            by_level = m.get("samples_by_level") or {hf_level: m["hf_samples_by_epoch"]}
+            by_level, hf_level = samples_by_level(m, protocol["n_laser"])
             epochs = scores.shape[0]
             wall = m.get("wall_time_by_epoch") or list(
                 np.arange(1, epochs + 1) * m["wall_time_s"] / epochs)
@@ -77,7 +74,7 @@ def points(paths) -> list[dict]:
                 "run": path.stem, "method": method, "updates": protocol["updates_per_cycle"],
                 "schedule": describe(fidelity, hf_level), "fidelity": fidelity,
                 "hf_level": hf_level, "scores": scores,
-                "samples_by_level": {k: np.asarray(v, float) for k, v in by_level.items()},
+                "samples_by_level": by_level,
                 "lf_by_epoch_missing": method != "sac" and "samples_by_level" not in m,
                 "wall_time_by_epoch": np.asarray(wall, float),
                 "provenance": results.get("provenance")})
@@ -86,8 +83,8 @@ def points(paths) -> list[dict]:
 
 def costs(point: dict, model: str, measured) -> np.ndarray:
     """(epochs, seeds) cumulative data cost of a point under `model`."""
-    per_level = level_costs(model, point["samples_by_level"], point["hf_level"], measured)
-    return data_cost(point["samples_by_level"], per_level)
+    return data_cost(point["samples_by_level"],
+                     level_costs(model, point["samples_by_level"], point["hf_level"], measured))
 
 
 def single_fidelity_sac(point: dict) -> bool:
@@ -104,16 +101,11 @@ def reach(point: dict, threshold: float, measured) -> dict:
     return {"final_score": float(final.mean()), "final_score_std": float(final.std()),
             "seeds": int(final.size), "epoch_reached": None if epoch is None else epoch + 1,
             "cost": {model: finite(hf_to_reach(point["scores"], costs(point, model, measured),
-                                               threshold)) for model in _models(measured)},
+                                               threshold)) for model in cost_models(measured)},
             "total_cost": {model: float(costs(point, model, measured)[-1].mean())
-                           for model in _models(measured)},
+                           for model in cost_models(measured)},
             "wall_s": None if epoch is None else float(point["wall_time_by_epoch"][epoch]),
             "wall_s_total": float(point["wall_time_by_epoch"][-1])}
-
-
-def _models(measured) -> tuple[str, ...]:
-    return COST_MODELS if measured is not None else tuple(m for m in COST_MODELS
-                                                          if m != "measured")
 
 
 def compare(point: dict, ref: dict, threshold: float, measured, resamples: int,
@@ -121,7 +113,7 @@ def compare(point: dict, ref: dict, threshold: float, measured, resamples: int,
     """model -> the point's saving against ref at the fixed threshold: bootstrap interval and
     permutation p."""
     out = {}
-    for model in _models(measured):
+    for model in cost_models(measured):
         args = (ref["scores"], costs(ref, model, measured), point["scores"],
                 costs(point, model, measured), 1.0)
         boot = bootstrap_saving(*args, resamples, threshold=threshold)

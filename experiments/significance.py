@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from experiments.ablation import label_score_axes
-from experiments.data_cost import PAPER, check_arguments, saving
+from experiments.data_cost import PAPER, check_arguments, cost_by_epoch, measured_costs, saving
 from experiments.tables import markdown_table
+from mfsjax.fidelity import COST_MODELS
 
 CHUNK = 2000  # permutations evaluated together: (epochs, CHUNK, seeds) arrays
 
@@ -140,6 +141,15 @@ def analyse(named_runs: dict[str, dict], fractions, draws: int, group: int | Non
             "placebo": [placebo(scores, hf, group, f, draws, confidence) for f in fractions]}
 
 
+def with_cost(results: dict, model: str) -> dict:
+    """A data_cost results dict whose HF samples by epoch are each method's data cost under
+    `model` (`experiments.data_cost.cost_by_epoch`), so that every test here reads the cost."""
+    n_laser, measured = results["protocol"]["n_laser"], measured_costs()
+    return {**results, "methods": {
+        method: {**m, "hf_samples_by_epoch": cost_by_epoch(m, n_laser, model, measured).tolist()}
+        for method, m in results["methods"].items()}}
+
+
 def tables(analysis: dict, fractions) -> str:
     fmt = lambda x: "-" if x is None else f"{x:.1%}"
     lines = [[name, method, *(f"{fmt(t['saving'])} (p = {t['p_value']:.3g}; null "
@@ -189,6 +199,9 @@ def main(argv=None) -> None:
                         "half the pooled seeds)")
     parser.add_argument("--pool", action="store_true",
                         help="test each method on the seeds of all the runs together")
+    parser.add_argument("--cost", choices=COST_MODELS, default=None,
+                        help="test the data cost saved under this model (mfsjax.fidelity) "
+                             "instead of the HF samples simulated")
     parser.add_argument("--out", type=Path, default=None, help="write the analysis as JSON")
     parser.add_argument("--plot", type=Path, default=None,
                         help="a PNG of each run's (or the pool's) curves and thresholds")
@@ -199,6 +212,8 @@ def main(argv=None) -> None:
     stems = [path.stem for path in args.results]
     name = (lambda path: path.stem) if len(set(stems)) == len(set(args.results)) else str
     runs = {name(path): json.loads(path.read_text()) for path in args.results}
+    if args.cost is not None:
+        runs = {name: with_cost(r, args.cost) for name, r in runs.items()}
     missing = [name for name, r in runs.items() if "sac" not in r["methods"]]
     if missing:
         parser.error(f"{missing} is invalid: allowed results that hold a sac run")
