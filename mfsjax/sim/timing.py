@@ -6,6 +6,7 @@ experiment time with these.
 
 from __future__ import annotations
 
+import functools
 import math
 import statistics
 import time
@@ -127,17 +128,18 @@ def episode_costs(lasers, episodes: int, repeats: int,
                   numpy_episodes: int | None) -> list[dict]:
     """Seconds for `episodes` naive episodes of the paper preset at E=1, per fidelity (paper
     Fig. 9: 6.11 s at 128 rays), per fidelity of `fidelities(lasers)`: JAX's median of
-    `repeats`, and the NumPy twin's loop over numpy_episodes of them scaled to `episodes`
-    (None: not timed). Episodes start from prepared scenes: resets are not timed."""
+    `repeats`, the fidelities' samples taken in turn (`interleaved_median_seconds`), and the
+    NumPy twin's loop over numpy_episodes of them scaled to `episodes` (None: not timed).
+    Episodes start from prepared scenes: resets are not timed."""
     paper = sim.SimConfig()
+    levels = [paper.replace(n_laser=f.n_laser, substeps=f.substeps) for f in fidelities(lasers)]
+    starts = initial_states(paper, episodes, seed=2)
+    scenes = unbatch(starts, keep_axis=True)
+    passes = [functools.partial(_episodes, make_naive_rollout(cfg, cfg.max_steps), scenes)
+              for cfg in levels]
+    seconds = interleaved_median_seconds(passes, repeats)
     out = []
-    for fidelity in fidelities(lasers):
-        cfg = paper.replace(n_laser=fidelity.n_laser, substeps=fidelity.substeps)
-        starts = initial_states(cfg, episodes, seed=2)
-        scenes = unbatch(starts, keep_axis=True)
-        rollout = make_naive_rollout(cfg, cfg.max_steps)
-        jax_s = median_seconds(
-            lambda: [jax.block_until_ready(rollout(e)) for e in scenes], repeats)
+    for fidelity, cfg, jax_s in zip(fidelities(lasers), levels, seconds):
         numpy_s, timed = None, None
         if numpy_episodes is not None:
             timed = min(episodes, numpy_episodes)
@@ -153,6 +155,11 @@ def episode_costs(lasers, episodes: int, repeats: int,
                     "paper_seconds": None if fidelity.is_lf else PAPER_EPISODE_SECONDS.get(
                         fidelity.n_laser)})
     return out
+
+
+def _episodes(rollout: Callable, scenes: list) -> None:
+    for scene in scenes:
+        jax.block_until_ready(rollout(scene))
 
 
 def us_per_step(cfg: sim.SimConfig, steps: int = 100, repeats: int = 5) -> float:
