@@ -1,0 +1,114 @@
+"""A run directory nothing can spoil: one live run per directory (a lock), no silent overwrite
+of a finished run, and files written whole (a temporary name, then a rename).
+
+Hydra's default run directories are timestamped and so always new; these guards matter for
+the runs given an explicit `hydra.run.dir`, which is how scripts and Slurm jobs run them.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import shutil
+import socket
+from pathlib import Path
+
+LOCK = ".lock"
+RUN_FILES = ("metrics.jsonl", "results.json", "checkpoints")  # what makes a directory a run's
+
+
+class RunDirError(RuntimeError):
+    """A run directory that cannot be used as asked; its message is one line."""
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write `data` to path so that a kill mid-write leaves the old file whole."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def run_files(run_dir: Path) -> list[Path]:
+    """The files and folders in run_dir that a run left (metrics, results, checkpoints, actors)."""
+    run_dir = Path(run_dir)
+    found = [run_dir / name for name in RUN_FILES if (run_dir / name).exists()]
+    return found + sorted(run_dir.glob("actor*.msgpack"))
+
+
+def claim(run_dir: Path, resume: bool, overwrite: bool) -> list[str]:
+    """Check that a run may start in run_dir -> the names removed (with overwrite).
+
+    A directory that holds a run is refused unless resume (continue it) or overwrite (start
+    over: the run's files are removed); resume and overwrite together are refused too."""
+    if resume and overwrite:
+        raise RunDirError("resume=true and overwrite=true together are invalid: allowed one of "
+                          "them (continue the run, or start over)")
+    found = run_files(run_dir)
+    if not found or resume:
+        return []
+    if not overwrite:
+        raise RunDirError(f"{run_dir} holds a run ({', '.join(p.name for p in found)}): "
+                          f"resume=true continues it, overwrite=true starts over")
+    for path in found:
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    return [path.name for path in found]
+
+
+class RunLock:
+    """An exclusive lock on run_dir/.lock held while a run writes there (fcntl.flock: the
+    kernel drops it when the process dies, so a killed run's lock is taken over)."""
+
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / LOCK
+        self._file = None
+        self.taken_over: str | None = None  # "pid@host" of a run that died holding the lock
+
+    def __enter__(self) -> RunLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        file = open(self.path, "a+")
+        try:
+            fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            file.seek(0)
+            holder = file.read().strip() or "unknown"
+            file.close()
+            raise RunDirError(f"{self.path.parent} is in use by process {holder} (it holds "
+                              f"{self.path}): wait for it to end, or use another "
+                              f"hydra.run.dir") from None
+        file.seek(0)
+        self.taken_over = file.read().strip() or None
+        file.seek(0)
+        file.truncate()
+        file.write(f"{os.getpid()}@{socket.gethostname()}")
+        file.flush()
+        self._file = file
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._file.truncate(0)  # emptied, not removed: a process waiting on it keeps one file
+        self._file.flush()
+        fcntl.flock(self._file, fcntl.LOCK_UN)
+        self._file.close()
+        self._file = None
+
+
+def differences(saved, now, prefix: str = "") -> list[str]:
+    """"field: <now> now, <saved> in the run" for each leaf that differs between two nested
+    config dicts (a field only one of them has reads as missing)."""
+    if isinstance(saved, dict) and isinstance(now, dict):
+        out = []
+        for key in sorted(set(saved) | set(now)):
+            missing = "(missing)"
+            out += differences(saved.get(key, missing), now.get(key, missing),
+                               f"{prefix}{key}.")
+        return out
+    if saved == now:
+        return []
+    return [f"{prefix[:-1]}: {now} now, {saved} in the run"]
