@@ -18,8 +18,9 @@ after a warm-up epoch that compiles:
 
 The replay buffer holds at least one cycle's rows (100 E n). Prints cycles/s per contender
 and E, with the 1-minute load average before and after each round, and writes them as JSON
-(default benchmarks/results/epoch_bench.json, its `cases` one {num_envs, <contender>_cycles_per_s}
-each).
+(default benchmarks/results/epoch_bench_e1_e64.json, named for the E measured, and
+epoch_bench_e1_e64_before.json with --before; its `cases` one {num_envs,
+<contender>_cycles_per_s} each).
 """
 
 from __future__ import annotations
@@ -36,9 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import write_report
-
-DEFAULT_OUT = Path(__file__).parent / "results" / "epoch_bench.json"
+from benchmarks.sim_bench import case_path, envs_part, write_report
 
 
 def bench_configs(pkg: str, num_envs: int, cycles: int):
@@ -98,8 +97,12 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--cycles", type=int, default=10, help="cycles per epoch")
     parser.add_argument("--before", default=None, help="an older copy of mfsjax to import")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default benchmarks/results/epoch_bench_<E>[_before].json")
     args = parser.parse_args()
+    if args.out is None:
+        args.out = case_path("epoch_bench", [envs_part(args.envs),
+                                             "before" if args.before else ""])
     makers = {"loop": lambda e: loop_epoch("mfsjax", e, args.cycles),
               "epoch": lambda e: device_epoch(e, args.cycles)}
     if args.before:

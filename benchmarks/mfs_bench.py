@@ -22,7 +22,8 @@ crash rate of a run well into training), and run their cycles alternately, so ot
 machine hurts both alike. Reported: mean (the table's ratio) and median seconds per cycle, and
 per mfs cycle the HF samples, puzzles found and solved, LF samples, lockstep device steps,
 chunks, and where its time went. Prints a table and writes JSON (default
-benchmarks/results/mfs_bench.json, its `cases` one {num_envs, actor, sac_s, mfs_s, ratio,
+benchmarks/results/mfs_bench_<case>.json, named for the case by `case_name`, e.g.
+mfs_bench_whole_run_100_e1024.json; its `cases` one {num_envs, actor, sac_s, mfs_s, ratio,
 sac_loop_s, ratio_vs_loop} each). The mean is the measure at E > 1: an environment that runs
 ahead does part of the next cycle's work, so single cycles take 1 or 2 episodes' steps. A cycle
 is not the same data for the two methods: sac simulates 100 HF steps per environment, mfs more
@@ -57,12 +58,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import git_commit, write_report
+from benchmarks.sim_bench import case_path, envs_part, git_commit, number_part, write_report
 from mfsjax import mfs
 from mfsjax.train import TrainConfig
 
 TARGET_RATIOS = {1: 1.1, 1024: 1.2}  # mfs / sac per cycle at most, by E (others: 1.2)
-DEFAULT_OUT = Path(__file__).parent / "results" / "mfs_bench.json"
 
 
 def epoch_length(cycles: int, longest: int = TrainConfig.eval_every) -> int:
@@ -252,6 +252,26 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def case_name(args, search_decay_given: bool) -> list[str]:
+    """The default report's name parts: whole_run_100_e1024 for a whole run of 100 cycles at
+    E = 1024 (each E's cycles before it), e1_e1024 for cycles with every crash searched, then
+    fresh without --actor, each mfs setting given away from its default, before with --before."""
+    if args.whole_run:
+        runs = [f"{args.cycles[min(i, len(args.cycles) - 1)]}_e{e}"
+                for i, e in enumerate(args.envs)]
+        parts = ["whole_run_" + "_".join(runs)]
+    else:
+        parts = [envs_part(args.envs)]
+    defaults = mfs.MFSConfig()
+    parts += ["quick" if args.quick else "", "fresh" if args.actor is None else "",
+              f"search_decay{number_part(args.search_decay)}" if search_decay_given else "",
+              *(f"{name}{getattr(args, name)}" for name in ("chunk_steps", "run_ahead")
+                if getattr(args, name) != getattr(defaults, name)),
+              "overlap_search" if args.overlap_search != defaults.overlap_search else "",
+              "before" if args.before else ""]
+    return parts
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 1024])
@@ -277,11 +297,15 @@ def main(argv=None) -> dict:
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument("--before", default=None,
                         help="an older copy of mfsjax to import: its sac and mfs take turns too")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default benchmarks/results/mfs_bench_<case>.json (case_name)")
     args = parser.parse_args(argv)
     commit = git_commit()
+    search_decay_given = args.search_decay is not None
     if args.quick:
         args.envs, args.cycles = [1], [10 if args.whole_run else 3]
+    if args.out is None:
+        args.out = case_path("mfs_bench", case_name(args, search_decay_given))
     if args.search_decay is None:
         args.search_decay = mfs.MFSConfig.search_decay if args.whole_run else 0.0
     mfs_options = dict(chunk_steps=args.chunk_steps, workers=args.workers,

@@ -29,7 +29,8 @@ chunk):
 Reported: the best round's wall and CPU ms per puzzle, puzzles per second, the speed-up of
 solve_many over the others, and whether all engines gave the same plans (success, LF steps,
 nodes, depth, actions). Prints a table and writes JSON (default
-benchmarks/results/search_bench.json).
+benchmarks/results/search_bench_e<E>.json, E the capture's; e.g. search_bench_e1024_before.json
+with --before).
 """
 
 from __future__ import annotations
@@ -44,13 +45,12 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.sim_bench import git_commit, write_report
+from benchmarks.sim_bench import case_path, git_commit, write_report
 from experiments.tables import markdown_table
 from mfsjax.mfs import MFS_SEARCH
 from mfsjax.puzzle.search import SearchConfig, _parse, _solve_generators, solve, solve_many
 from mfsjax.sim import SimConfig
 
-DEFAULT_OUT = Path(__file__).parent / "results" / "search_bench.json"
 OPTIONS = {"default": {}, "authors": {"n_actions": 3, "drop_undo": True},
            "mfs": {f.name: getattr(MFS_SEARCH, f.name) for f in dataclasses.fields(MFS_SEARCH)
                    if getattr(MFS_SEARCH, f.name) != f.default}}
@@ -212,7 +212,9 @@ def main(argv=None) -> dict:
                         help="the search options timed")
     parser.add_argument("--before", default=None,
                         help="an older copy of mfsjax to import (its solve_many per chunk)")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default benchmarks/results/search_bench_e<E>[_...].json: the "
+                             "capture's E, then quick, the options timed, before")
     args = parser.parse_args(argv)
     commit = git_commit()
     if args.quick:
@@ -238,6 +240,11 @@ def main(argv=None) -> dict:
     rows = [measure(puzzles, OPTIONS[name], frozen, args.rounds, args.alone, batches,
                     args.before) for name in args.options for frozen in (False, True)]
     print(table(rows))
+    if args.out is None:
+        args.out = case_path("search_bench", [
+            f"e{source.get('num_envs', 'x')}", "quick" if args.quick else "",
+            "_".join(args.options) if args.options != list(OPTIONS) else "",
+            "before" if args.before else ""])
     result = {"meta": {"commit": commit, "cpu_count": os.cpu_count(),
                        "machine": platform.machine(), "processor": platform.processor(),
                        "load_average": os.getloadavg(), "puzzles": source,

@@ -21,7 +21,8 @@ in speed slows them alike. NumPy then steps one environment at a time, as a plai
 simulator runs; for large E it times --numpy-envs of them and scales (its rate per vehicle
 does not depend on E). Other load on the machine slows every column: the output records the
 load average.
-Prints tables and writes JSON (default benchmarks/results/sim_bench.json)."""
+Prints tables and writes JSON (default benchmarks/results/sim_bench_<case>.json, named for E
+and the settings that change what is timed, e.g. sim_bench_e4096_0rays.json)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ import importlib
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 from collections.abc import Callable
@@ -61,7 +63,6 @@ LASER_LEVELS = (0, 8, 32, 128)
 ENV_COUNTS = (1, 64, 1024, 4096)
 TARGET_VEHICLE_STEPS = 3_000_000  # the speed goal at E=4096, 4 vehicles, 128 rays
 TARGET_SPEEDUP = 100
-DEFAULT_OUT = Path(__file__).parent / "results" / "sim_bench.json"
 
 
 def bench_config(fidelity: Fidelity, n_vehicles: int = N_VEHICLES,
@@ -210,6 +211,26 @@ def git_commit() -> str | None:
                               text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return None
+
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def case_path(benchmark: str, parts: list[str]) -> Path:
+    """benchmarks/results/<benchmark>_<part>_....json: a benchmark's default report, named for
+    the case it measures (E and each setting that changes what is timed; not the commit, which
+    the report records), so that a later run of the same case replaces the file."""
+    return RESULTS / ("_".join([benchmark, *(part for part in parts if part)]) + ".json")
+
+
+def envs_part(envs) -> str:
+    """e1_e1024 for E = 1 and 1024."""
+    return "_".join(f"e{e}" for e in envs)
+
+
+def number_part(x: float) -> str:
+    """200 for 200.0, 11.513, 1e9 for 1e9."""
+    return re.sub(r"e\+?0*(\d)", r"e\1", f"{x:g}")
 
 
 def write_report(path: Path, report: dict) -> None:
@@ -395,8 +416,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--before", default=None,
                         help="an older mfsjax, copied and renamed to this importable package, "
                              "timed in turn with ours")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default benchmarks/results/sim_bench_<case>.json (case_path)")
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = case_path("sim_bench", [
+            "quick" if args.quick else "", envs_part(args.envs or (
+                (1, 64) if args.quick else ENV_COUNTS)),
+            "_".join(map(str, args.lasers)) + "rays" if args.lasers else "",
+            f"substeps{args.substeps}" if args.substeps != HF_SUBSTEPS else "",
+            "matched_obs" if args.matched_obs else "",
+            f"vmas_threads{args.vmas_threads}" if args.vmas_threads != 1 else "",
+            f"cpu_devices{args.cpu_devices}" if args.cpu_devices != (os.cpu_count() or 1) else "",
+            "before" if args.before else ""])
     defaults = (dict(envs=[1, 64], lasers=[0, 128], steps=20, numpy_envs=2, numpy_steps=20,
                      vmas_steps=3, episodes=5, numpy_episodes=2) if args.quick else
                 dict(envs=list(ENV_COUNTS), lasers=list(LASER_LEVELS), steps=100, numpy_envs=4,

@@ -41,7 +41,7 @@ VMAS+sbx (loop_ratio: mfsjax loop / VMAS+sbx). The loops' cycles are also timed 
 the rollout (for VMAS + sbx with its storing, which SB3 does per step) and the rest (for
 mfsjax storing, the cycle's metrics and the updates). The load average is recorded before
 and after every round. Prints a markdown table and writes JSON (default
-benchmarks/results/train_bench.json).
+benchmarks/results/train_bench_e1_e64.json, named for the E measured).
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import git_commit, markdown_table, write_report
+from benchmarks.sim_bench import case_path, envs_part, git_commit, markdown_table, write_report
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.tally import Tally
@@ -74,7 +74,6 @@ from mfsjax.train import (
 
 ENV_COUNTS = (1, 64)
 TARGET_RATIO = 10.0  # at E = 1
-DEFAULT_OUT = Path(__file__).parent / "results" / "train_bench.json"
 VERSIONS = ("jax", "jaxlib", "flax", "optax", "numpy", "torch", "vmas", "sbx-rl",
             "stable_baselines3", "gymnasium")
 
@@ -372,8 +371,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--warmup", type=int, default=2, help="cycles before the rounds")
     parser.add_argument("--vmas-threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--quick", action="store_true", help="1 round of 2 cycles")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default benchmarks/results/train_bench_e1_e64.json (its E)")
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = case_path("train_bench", [
+            envs_part(args.envs), "quick" if args.quick else "",
+            f"vmas_threads{args.vmas_threads}" if args.vmas_threads != 1 else ""])
     if args.quick:
         args.rounds, args.cycles = 1, 2
     missing = vmas_sbx_available()
