@@ -198,7 +198,7 @@ def reference(trainer, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("mfs")
     recorded = trainer._replace(mfs=trainer.mfs._replace(chunk=chunk_recording))
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(mfs, "decide", recording)
+        patch.setattr(mfs.host, "decide", recording)  # where run_cycle looks it up
         results, carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False,
                                trainer=recorded, mfs_cfg=MFS_CFG)
     return Reference(results, carry, decisions, run_dir, chunks)
