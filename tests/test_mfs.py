@@ -25,7 +25,8 @@ from mfsjax.puzzle import Puzzle, SearchConfig, extract_puzzles, solve
 from mfsjax.rollout import TrainCarry, explore_policy
 from mfsjax.sac import SACConfig, buffer_init, make_sac
 from mfsjax.tally import Tally
-from mfsjax.train import EVAL_SEED, TrainConfig, _store_seed, make_trainer, train
+from mfsjax.train import EVAL_SEED, TrainConfig, make_trainer, train
+from mfsjax.train.trainer import _store_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
