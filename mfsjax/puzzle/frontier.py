@@ -28,6 +28,7 @@ import numpy as np
 
 from mfsjax.puzzle.actions import ACTIONS, INVERSE, combined_order, queues_in_frame
 from mfsjax.puzzle.lf import arc_table
+from mfsjax.puzzle.visited import state_keys
 from mfsjax.sim import dynamics
 from mfsjax.sim.config import SimConfig
 
@@ -107,26 +108,6 @@ class _Table:
         if fill is None:
             return np.empty(shape, dtype)
         return np.zeros(shape, dtype) if fill == 0 else np.full(shape, fill, dtype)
-
-
-def state_key(pose, active, grid) -> bytes:
-    """One state's key for prune_visited (pose (n, 3), active (n,), grid: visited_grid), as
-    `state_keys` gives it, so the one-by-one search and the frontier prune alike."""
-    return state_keys(np.zeros(1, np.int64), pose[None], active[None],
-                      np.array([grid[0], grid[0], grid[1]]))[0]
-
-
-def state_keys(owner, pose, active, cell_size) -> list[bytes]:
-    """The prune_visited keys of G states (pose (G, n, 3), active (G, n)) of the searches
-    `owner` (G,), one bytes string each: two are equal exactly when the search, the active
-    flags and the active vehicles' cells are (a parked vehicle's cell reads 0).
-    cell_size: (3,) the grid's (metres, metres, radians)."""
-    count, n = active.shape
-    cell = np.floor(pose / cell_size).astype(np.int64)
-    cell *= active[..., None]
-    rows = np.empty((count, 1 + 4 * n), np.int64)
-    rows[:, 0], rows[:, 1:n + 1], rows[:, n + 1:] = owner, active, cell.reshape(count, -1)
-    return rows.view(np.dtype((np.void, rows.shape[1] * 8))).ravel().tolist()
 
 
 class _Setup:

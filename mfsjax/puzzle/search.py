@@ -18,8 +18,9 @@ from typing import NamedTuple
 import numpy as np
 
 from mfsjax.puzzle.actions import ACTION_SETS, ACTIONS, INVERSE, combined_order
-from mfsjax.puzzle.frontier import solve_frontier, state_key as _key
+from mfsjax.puzzle.frontier import solve_frontier
 from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand_many
+from mfsjax.puzzle.visited import state_key as _key
 from mfsjax.sim.config import SimConfig
 from mfsjax.validation import checker
 
