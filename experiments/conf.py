@@ -101,7 +101,8 @@ class RunConfig:
     seed: int = 0
     seeds: int = 2  # seeds trained together by experiment=train (SAC's spread is wide)
     method: str = "sac"
-    resume: bool = False
+    resume: bool = False  # continue the run in hydra.run.dir from its newest checkpoint
+    overwrite: bool = False  # start over in a hydra.run.dir that holds a run (removing it)
     train: Any = field(default_factory=TrainNode)
     mfs: Any = MISSING
 

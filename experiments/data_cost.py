@@ -149,7 +149,7 @@ def run(cfg, run_dir: Path) -> dict:
         if method == "expert":  # the paper's expert: the mfs seed with the best final score
             method_cfg = mfs_cfg.replace(expert_path=runs["mfs"]["actor"]["path"])
         runs[method], _ = train(base.replace(method=method), sim_cfg, sac_cfg,
-                                run_dir=run_dir / method, mfs_cfg=method_cfg)
+                                run_dir=run_dir / method, mfs_cfg=method_cfg, resume=cfg.resume)
         runs[method]["hf_samples_by_seed"] = per_seed_hf(run_dir / method)
     results = summarise(runs, exp, sim_cfg, base)
     results["wall_time_s"] = time.perf_counter() - started

@@ -31,6 +31,8 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
 from experiments.conf import register
+from mfsjax.rundir import RunDirError, RunLock, claim, write_atomic
+from mfsjax.stopping import Stopped
 from mfsjax.validation import ConfigError
 
 register()
@@ -66,18 +68,29 @@ def quiet_console() -> None:
 @hydra.main(version_base=None, config_name="run")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     quiet_console()
     module = importlib.import_module(f"experiments.{cfg.experiment.name}")
     with contextlib.redirect_stdout(_LogLines(sys.stdout)):
         try:
-            results = module.run(cfg, run_dir)
-        except ConfigError as error:
-            log.info("error: %s", error)
-            print(f"error: {error}", file=sys.stderr)
-            sys.exit(2)
-        (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+            with RunLock(run_dir):
+                removed = claim(run_dir, cfg.resume, cfg.overwrite)
+                if removed:
+                    print(f"overwrite=true: removed {', '.join(removed)} from {run_dir}")
+                write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+                results = module.run(cfg, run_dir)
+                write_atomic(run_dir / "results.json", json.dumps(results, indent=2))
+        except (ConfigError, RunDirError) as error:
+            _exit(f"error: {error}", 2)
+        except Stopped as stopped:
+            _exit(str(stopped), stopped.exit_code)
         print(f"results in {run_dir}")
+
+
+def _exit(line: str, status: int) -> None:
+    """The run's last line on stderr (and in run.log), then exit with status."""
+    log.info("%s", line)
+    print(line, file=sys.stderr)
+    sys.exit(status)
 
 
 TYPES = {"Integer": "an int", "Float": "a number", "Boolean": "true or false",

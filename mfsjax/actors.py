@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from mfsjax.rundir import write_atomic
 from mfsjax.validation import ConfigError
 
 
@@ -23,9 +24,9 @@ def save_actors(run_dir: Path, first_seed: int, actor_params, score) -> dict:
     params = jax.device_get(actor_params)
     one = lambda i: serialization.to_bytes(jax.tree.map(lambda x: x[i], params))
     for i in range(len(score)):
-        Path(run_dir, f"actor_seed{first_seed + i}.msgpack").write_bytes(one(i))
+        write_atomic(Path(run_dir, f"actor_seed{first_seed + i}.msgpack"), one(i))
     best = int(np.argmax(score))
-    Path(run_dir, "actor.msgpack").write_bytes(one(best))
+    write_atomic(Path(run_dir, "actor.msgpack"), one(best))
     return {"path": str(Path(run_dir, "actor.msgpack")), "seed": first_seed + best,
             "final_score": float(score[best])}
 

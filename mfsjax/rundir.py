@@ -35,11 +35,17 @@ def write_atomic(path: Path, data: str | bytes) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def run_files(run_dir: Path) -> list[Path]:
-    """The files and folders in run_dir that a run left (metrics, results, checkpoints, actors)."""
+def run_files(run_dir: Path, depth: int = 1) -> list[Path]:
+    """The files and folders in run_dir that a run left (metrics, results, checkpoints,
+    actors), and the subfolders, `depth` levels down, that hold one (an experiment's method
+    runs)."""
     run_dir = Path(run_dir)
     found = [run_dir / name for name in RUN_FILES if (run_dir / name).exists()]
-    return found + sorted(run_dir.glob("actor*.msgpack"))
+    found += sorted(run_dir.glob("actor*.msgpack"))
+    if depth > 0 and run_dir.is_dir():
+        found += [sub for sub in sorted(run_dir.iterdir())
+                  if sub.is_dir() and sub not in found and run_files(sub, depth - 1)]
+    return found
 
 
 def claim(run_dir: Path, resume: bool, overwrite: bool) -> list[str]:
@@ -63,14 +69,21 @@ def claim(run_dir: Path, resume: bool, overwrite: bool) -> list[str]:
 
 class RunLock:
     """An exclusive lock on run_dir/.lock held while a run writes there (fcntl.flock: the
-    kernel drops it when the process dies, so a killed run's lock is taken over)."""
+    kernel drops it when the process dies, so a killed run's lock is taken over). Entering it
+    again in the process that holds it (the runner, then `train` in the same directory) is
+    allowed."""
+
+    _held: dict[Path, int] = {}  # lock path -> how many times this process entered it
 
     def __init__(self, run_dir: Path):
-        self.path = Path(run_dir) / LOCK
+        self.path = (Path(run_dir) / LOCK).absolute()
         self._file = None
         self.taken_over: str | None = None  # "pid@host" of a run that died holding the lock
 
     def __enter__(self) -> RunLock:
+        if self.path in RunLock._held:
+            RunLock._held[self.path] += 1
+            return self
         self.path.parent.mkdir(parents=True, exist_ok=True)
         file = open(self.path, "a+")
         try:
@@ -89,9 +102,14 @@ class RunLock:
         file.write(f"{os.getpid()}@{socket.gethostname()}")
         file.flush()
         self._file = file
+        RunLock._held[self.path] = 1
         return self
 
     def __exit__(self, *exc) -> None:
+        RunLock._held[self.path] -= 1
+        if RunLock._held[self.path]:
+            return
+        del RunLock._held[self.path]
         self._file.truncate(0)  # emptied, not removed: a process waiting on it keeps one file
         self._file.flush()
         fcntl.flock(self._file, fcntl.LOCK_UN)

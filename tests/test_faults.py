@@ -2,17 +2,26 @@
 a killed run's lock, a changed configuration, signals."""
 
 import errno
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
+import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from mfsjax import rundir
 from mfsjax.rundir import RunDirError, RunLock, claim, differences, write_atomic
+from mfsjax.sac import SACConfig
+from mfsjax.sim import SimConfig
 from mfsjax.stopping import Stopped, StopSignals
+from mfsjax.train import TrainConfig, make_trainer, train
+from mfsjax.train.checkpoints import CheckpointError
 
 
 def test_a_failed_write_leaves_the_old_file_whole(tmp_path, monkeypatch):
@@ -95,3 +104,118 @@ def test_a_signal_before_the_first_epoch_stops_at_once_and_later_ones_wait():
         time.sleep(0.1)
         assert stop.requested == signal.SIGINT and Stopped(stop.requested, 0).exit_code == 130
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
+SIM = SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20)  # test_train's shapes
+SAC_CFG = SACConfig(hidden=(32, 32), batch_size=32, buffer_size=1000, warmup_steps=20)
+TRAIN = TrainConfig(seeds=2, cycles=6, eval_every=2, steps_per_cycle=20, updates_per_cycle=4,
+                    eval_episodes=2, num_envs=2, checkpoint_every=1)
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return make_trainer(TRAIN, SIM, SAC_CFG)
+
+
+@pytest.fixture(scope="module")
+def runs(trainer, tmp_path_factory):
+    """The uninterrupted run's results, and a run directory stopped after epoch 2 of 3 (its
+    checkpoints 1 and 2 kept)."""
+    reference, _ = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer)
+    stopped = tmp_path_factory.mktemp("stopped")
+    train(TRAIN, SIM, SAC_CFG, run_dir=stopped, stop_after=2, progress=False, trainer=trainer)
+    return reference, stopped
+
+
+def _checkpoint_file(run_dir: Path, kind: str) -> Path:
+    step = run_dir / "checkpoints" / "2"
+    if kind == "data":  # the largest array chunk
+        return max((step / "state/ocdbt.process_0/d").iterdir(), key=lambda p: p.stat().st_size)
+    return step / {"meta": "meta/metadata", "manifest": "state/manifest.ocdbt",
+                   "array metadata": "state/_METADATA"}[kind]
+
+
+def _damage(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    if how == "missing":
+        path.unlink()
+    elif how == "truncated":
+        path.write_bytes(data[:len(data) // 3])
+    else:  # flipped: 16 bytes in the middle
+        mid = len(data) // 2
+        path.write_bytes(data[:mid] + bytes(b ^ 0xFF for b in data[mid:mid + 16])
+                         + data[mid + 16:])
+
+
+@pytest.mark.parametrize("kind, how", [("data", "flipped"), ("manifest", "truncated"),
+                                       ("meta", "missing"), ("array metadata", "flipped")])
+def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous(runs, trainer, tmp_path, kind,
+                                                                how, capfd):
+    reference, stopped = runs
+    run_dir = tmp_path / "run"
+    shutil.copytree(stopped, run_dir)
+    _damage(_checkpoint_file(run_dir, kind), how)
+    capfd.readouterr()
+    results, _ = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, resume=True, progress=False,
+                       trainer=trainer)
+    err = capfd.readouterr().err
+    assert results["scores"] == reference["scores"]  # epochs 2 and 3 run again, to the same end
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"checkpoint 2 in {run_dir / 'checkpoints'} cannot be restored (")
+    assert lines[0].endswith("); removed it, resuming from checkpoint 1")
+    epochs = [json.loads(line)["epoch"] for line in (run_dir / "metrics.jsonl").open()]
+    assert epochs == [1, 2, 3]  # rewritten from the checkpoint's history: no epoch twice
+
+
+def test_no_checkpoint_restores(runs, trainer, tmp_path, capfd):
+    _, stopped = runs
+    run_dir = tmp_path / "run"
+    shutil.copytree(stopped, run_dir)
+    for step in ("1", "2"):
+        _damage(run_dir / "checkpoints" / step / "meta/metadata", "missing")
+    with pytest.raises(CheckpointError) as error:
+        train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, resume=True, progress=False, trainer=trainer)
+    assert str(error.value) == (f"no checkpoint in {run_dir / 'checkpoints'} can be restored, so "
+                                f"resume=true has nothing to continue (overwrite=true starts over)")
+
+
+def test_a_full_disk_leaves_the_previous_checkpoint(runs, trainer, tmp_path, monkeypatch):
+    reference, _ = runs
+    save = ocp.CheckpointManager.save
+
+    def full_at_2(self, step, *args, **kwargs):
+        if step == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return save(self, step, *args, **kwargs)
+    monkeypatch.setattr(ocp.CheckpointManager, "save", full_at_2)
+    with pytest.raises(CheckpointError) as error:
+        train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, progress=False, trainer=trainer)
+    assert str(error.value) == (f"checkpoint 2 could not be written to {tmp_path / 'checkpoints'}"
+                                f": No space left on device, errno 28; the earlier checkpoints "
+                                f"are as they were")
+    monkeypatch.setattr(ocp.CheckpointManager, "save", save)
+    results, _ = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True, progress=False,
+                       trainer=trainer)
+    assert results["scores"] == reference["scores"]
+
+
+def test_a_run_directory_is_not_overwritten_by_accident(runs, trainer, tmp_path, capfd):
+    _, stopped = runs
+    run_dir = tmp_path / "run"
+    shutil.copytree(stopped, run_dir)
+    with pytest.raises(RunDirError, match="holds a run .*resume=true continues it"):
+        train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False, trainer=trainer)
+    with pytest.raises(RunDirError) as error:
+        train(TRAIN.replace(updates_per_cycle=5), SIM, SAC_CFG, run_dir=run_dir, resume=True,
+              progress=False, trainer=make_trainer(TRAIN.replace(updates_per_cycle=5), SIM,
+                                                   SAC_CFG))
+    assert str(error.value).startswith(f"resume=true: the run in {run_dir} has other settings: "
+                                       f"train.updates_per_cycle: 5 now, 4 in the run (")
+    capfd.readouterr()
+    results, _ = train(TRAIN.replace(cycles=2), SIM, SAC_CFG, run_dir=run_dir, overwrite=True,
+                       progress=False, trainer=trainer)
+    assert capfd.readouterr().err.startswith(
+        "overwrite=true: removed metrics.jsonl, checkpoints, actor.msgpack")
+    assert results["epochs"] == [1]
+    assert np.asarray(json.loads((run_dir / "metrics.jsonl").read_text())["score"]).shape == (2,)

@@ -3,33 +3,45 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import hashlib
 import json
+import os
+import sys
+import tempfile
+import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from mfsjax import sim
 from mfsjax.rollout import TrainCarry
+from mfsjax.rundir import RunDirError, differences, write_atomic
 from mfsjax.sac import SACConfig
 from mfsjax.tally import Tally
 from mfsjax.train.config import TrainConfig
 from mfsjax.train.trainer import Trainer, seed_keys
-from mfsjax.validation import ConfigError
+
+
+class CheckpointError(RunDirError):
+    """No checkpoint could be restored, or one could not be written; one line."""
 
 
 def _restore_or_init(trainer: Trainer, train_cfg: TrainConfig, store, meta: dict,
                      resume: bool) -> tuple[TrainCarry, list[dict], int, Tally]:
-    """A fresh carry, or with resume the latest checkpoint's, refused when it was made with
-    other settings -> carry, history (the epochs' records), epochs done, tally."""
+    """A fresh carry, or with resume the newest checkpoint that restores, refused when it was
+    made with other settings -> carry, history (the epochs' records), epochs done, tally."""
     carry = trainer.init(seed_keys(train_cfg))
     if not (resume and store.latest() is not None):
         return carry, [], 0, Tally.zeros(train_cfg.seeds)
     carry, saved = store.restore(carry)
-    if _resume_settings(saved["config"]) != _resume_settings(meta["config"]):
-        raise ConfigError("", "resume", True, f"where the run directory's run has this "
-                          f"configuration; the run in {store.run_dir} was made with another "
-                          f"configuration: {saved['config']} (this one: {meta['config']})")
+    changed = differences(_resume_settings(saved["config"]), _resume_settings(meta["config"]))
+    if changed:
+        raise RunDirError(f"resume=true: the run in {store.run_dir} has other settings: "
+                          f"{'; '.join(changed)} (train.checkpoint_every, keep_checkpoints and, "
+                          f"without a search gate or fidelity schedule, cycles may change)")
     history = saved["history"]
     tally = Tally.from_record(history[-1]) if history else Tally.zeros(train_cfg.seeds)
     return carry, history, saved["epoch"], tally
@@ -73,27 +85,86 @@ class CheckpointStore:
         return self._manager.latest_step()
 
     def save(self, epoch: int, carry: TrainCarry, meta: dict) -> None:
+        """Checkpoint `epoch` (orbax writes it aside and renames it when whole, so a failed
+        write leaves the previous checkpoints as they were); a failed write raises a one-line
+        CheckpointError."""
         args = self._ocp.args
-        self._manager.save(epoch, args=args.Composite(state=args.StandardSave(carry),
-                                                      meta=args.JsonSave(meta)))
+        meta = {**meta, "digest": carry_digest(carry)}
+        try:
+            self._manager.save(epoch, args=args.Composite(state=args.StandardSave(carry),
+                                                          meta=args.JsonSave(meta)))
+            self._manager.wait_until_finished()
+        except OSError as error:
+            raise CheckpointError(f"checkpoint {epoch} could not be written to "
+                                  f"{self._manager.directory}: {_reason(error)}; the earlier "
+                                  f"checkpoints are as they were") from None
 
     def restore(self, like: TrainCarry) -> tuple[TrainCarry, dict]:
-        """The latest checkpoint, laid out (shapes, dtypes, shardings) like `like`."""
+        """The newest checkpoint that restores, laid out (shapes, dtypes, shardings) like
+        `like`: one that does not is reported in one line and removed (its epochs are run
+        again, to the same result); none restoring raises a one-line CheckpointError."""
         args = self._ocp.args
         abstract = jax.tree.map(self._ocp.utils.to_shape_dtype_struct, like)
-        out = self._manager.restore(self.latest(), args=args.Composite(
-            state=args.StandardRestore(abstract), meta=args.JsonRestore()))
-        return out.state, out.meta
+        steps = sorted(self._manager.all_steps(), reverse=True)
+        for i, step in enumerate(steps):
+            try:
+                with _held_stderr():
+                    out = self._manager.restore(step, args=args.Composite(
+                        state=args.StandardRestore(abstract), meta=args.JsonRestore()))
+                if out.meta.get("digest") != carry_digest(out.state):
+                    raise ValueError("its arrays differ from the digest saved with them")
+                return out.state, out.meta
+            except Exception as error:  # noqa: BLE001 - any unreadable file means the same
+                older = f"resuming from checkpoint {steps[i + 1]}" if i + 1 < len(steps) else (
+                    "no older checkpoint")
+                print(f"checkpoint {step} in {self._manager.directory} cannot be restored "
+                      f"({_reason(error)}); removed it, {older}", file=sys.stderr, flush=True)
+                self._manager.delete(step)
+        raise CheckpointError(f"no checkpoint in {self._manager.directory} can be restored, so "
+                              f"resume=true has nothing to continue (overwrite=true starts over)")
 
     def close(self) -> None:
         self._manager.wait_until_finished()
         self._manager.close()
 
 
+def carry_digest(carry: TrainCarry) -> str:
+    """sha256 of every array of the carry: a checkpoint whose bytes changed restores to
+    another digest, which the readers of its files do not always notice."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(jax.device_get(carry)):
+        digest.update(np.ascontiguousarray(leaf).tobytes())
+    return digest.hexdigest()
+
+
+@contextlib.contextmanager
+def _held_stderr():
+    """File descriptor 2 sent to a scratch file while orbax reads a checkpoint: on a damaged
+    one tensorstore's callbacks print tracebacks ("Event loop is closed") into a closed event
+    loop that say nothing the one-line reason does not; what the read raises still raises."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as scratch:
+        os.dup2(scratch.fileno(), 2)
+        try:
+            yield
+        finally:
+            time.sleep(0.05)  # the callbacks of a failed read finish on their own threads
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def _reason(error: Exception) -> str:
+    """An exception in a few words: its type and the start of its message's first line."""
+    if isinstance(error, OSError) and error.strerror:
+        return f"{error.strerror}, errno {error.errno}"
+    text = str(error).strip().splitlines()
+    first = text[0] if text else ""
+    return type(error).__name__ + (f": {first[:70]}{'...' if len(first) > 70 else ''}"
+                                   if first else "")
+
+
 def _write_metrics(path: Path, history: list[dict]) -> None:
-    path.write_text("".join(json.dumps(record) + "\n" for record in history))
-
-
-def _append_metrics(path: Path, record: dict) -> None:
-    with path.open("a") as f:
-        f.write(json.dumps(record) + "\n")
+    """metrics.jsonl rewritten whole from the history: never an epoch twice, never half."""
+    write_atomic(path, "".join(json.dumps(record) + "\n" for record in history))

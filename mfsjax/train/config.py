@@ -32,7 +32,7 @@ class TrainConfig:
     eval_episodes: int = 10  # evaluation scenes, each one episode of max_steps
     num_envs: int = 1  # E environments rolled out together
     checkpoint_every: int = 10  # epochs between checkpoints (0: none); the last is always saved
-    keep_checkpoints: int = 1  # the latest is all resume needs; the buffer is ~105 MB a seed
+    keep_checkpoints: int = 2  # the previous one for when the newest is corrupt (~105 MB a seed)
     c_hf_us: float = 0.0  # C_H, microseconds per HF step for the data cost (0: measured)
     c_lf_us: float = 0.0  # C_L, microseconds per LF step (0: measured)
     # the levels training runs at, (rays, substeps, until) each (`mfsjax.fidelity`); empty:

@@ -10,6 +10,7 @@ rollout of `mfsjax.mfs`; the rest is shared.
 from __future__ import annotations
 
 import functools
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,11 +23,12 @@ import numpy as np
 from mfsjax import fidelity, mfs, sim
 from mfsjax.mfs import MFSConfig
 from mfsjax.rollout import EpochOutputs, Explorer, TrainCarry, Trajectory, sac_explorer
+from mfsjax.rundir import RunLock, claim
 from mfsjax.sac import SACConfig, UpdateMetrics
+from mfsjax.stopping import Stopped, StopSignals
 from mfsjax.tally import LevelCounts, Tally, cost_record, sample_costs
 from mfsjax.train.checkpoints import (
     CheckpointStore,
-    _append_metrics,
     _config_record,
     _restore_or_init,
     _write_metrics,
@@ -168,14 +170,17 @@ def make_levels(trainers: tuple[Trainer, ...], train_cfg: TrainConfig, sim_cfg: 
 def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
           run_dir: Path | None = None, resume: bool = False, stop_after: int | None = None,
           progress: bool = True, trainer: Trainer | tuple[Trainer, ...] | None = None,
-          mfs_cfg: MFSConfig | None = None) -> tuple[dict, TrainCarry]:
+          mfs_cfg: MFSConfig | None = None, overwrite: bool = False) -> tuple[dict, TrainCarry]:
     """Train `train_cfg.seeds` seeds together; returns (results dict, final TrainCarry).
 
     With run_dir: metrics.jsonl (one line per epoch), orbax checkpoints in checkpoints/, and
     each seed's final actor in actor_seed<seed>.msgpack, the best seed's (by final score) also
     in actor.msgpack, the file method=expert loads as its expert. resume continues from the
-    latest checkpoint there to exactly the uninterrupted result; stop_after ends this call
-    after that many epochs in total (a checkpoint is saved), as a job with a time limit would.
+    newest checkpoint that restores there to exactly the uninterrupted result; a directory
+    that holds a run is refused unless resume or overwrite (start over), and one live run
+    holds it at a time (`mfsjax.rundir`). stop_after ends this call after that many epochs in
+    total (a checkpoint is saved), as a job with a time limit would; SIGTERM or SIGINT ends it
+    after the epoch in progress, checkpointed, by raising `mfsjax.stopping.Stopped`.
     trainer: `make_trainers`' (one Trainer for a run with one level), None: made here.
     mfs_cfg: the `mfsjax.mfs.MFSConfig` of methods mfs and expert (None: the default one).
     """
@@ -183,6 +188,24 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
     if resume and run_dir is None:
         raise ConfigError("", "resume", resume, "with a run directory to resume from")
+    if run_dir is None:
+        return _train(train_cfg, sim_cfg, sac_cfg, None, False, stop_after, progress, trainer,
+                      mfs_cfg)
+    with RunLock(run_dir) as lock:
+        if lock.taken_over:
+            print(f"took over {lock.path} from process {lock.taken_over}, which is gone",
+                  file=sys.stderr)
+        removed = claim(run_dir, resume, overwrite)
+        if removed:
+            print(f"overwrite=true: removed {', '.join(removed)} from {run_dir}", file=sys.stderr)
+        return _train(train_cfg, sim_cfg, sac_cfg, Path(run_dir), resume, stop_after, progress,
+                      trainer, mfs_cfg)
+
+
+def _train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
+           run_dir: Path | None, resume: bool, stop_after: int | None, progress: bool, trainer,
+           mfs_cfg: MFSConfig) -> tuple[dict, TrainCarry]:
+    """`train` once its run directory is claimed."""
     started = time.perf_counter()
     trainers = _trainers(trainer, train_cfg, sim_cfg, sac_cfg, mfs_cfg)
     levels = make_levels(trainers, train_cfg, sim_cfg, mfs_cfg, sac_cfg)
@@ -190,27 +213,38 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     costs = sample_costs(sim_cfg, train_cfg.c_hf_us, train_cfg.c_lf_us)
     store = CheckpointStore(run_dir, train_cfg.keep_checkpoints) if run_dir else None
     meta = {"config": _config_record(train_cfg, sim_cfg, sac_cfg, mfs_cfg)}
-    carry, history, start_epoch, tally = _restore_or_init(trainer, train_cfg, store, meta,
-                                                          resume)
-    by_level = LevelCounts.from_record(history[-1]) if history else LevelCounts.zeros()
-    wall_before = history[-1]["wall_time_s"] if history else 0.0
-    clock = lambda: wall_before + time.perf_counter() - started
-    if run_dir:
-        _write_metrics(run_dir / "metrics.jsonl", history)
-    naive = jax.tree.map(lambda x: x[0], trainer.evaluate(carry.agent.actor_params, True))
-    last_epoch = train_cfg.epochs if stop_after is None else min(stop_after, train_cfg.epochs)
-    bar = _progress_bar(progress, train_cfg, start_epoch)
-    eval_metrics = None
     try:
-        for epoch in range(start_epoch + 1, last_epoch + 1):
-            carry, tally, by_level, eval_metrics, record = _run_epoch(
-                levels, train_cfg, sac_cfg, carry, epoch, tally, by_level, costs, clock, bar)
-            history.append(record)
-            _report_epoch(bar, record, run_dir)
-            if store and _checkpoint_due(train_cfg, epoch, last_epoch):
-                store.save(epoch, carry, {**meta, "epoch": epoch, "history": history})
+        with StopSignals() as stop:
+            carry, history, start_epoch, tally = _restore_or_init(trainer, train_cfg, store,
+                                                                  meta, resume)
+            stop.cycle = start_epoch * train_cfg.eval_every
+            by_level = LevelCounts.from_record(history[-1]) if history else LevelCounts.zeros()
+            wall_before = history[-1]["wall_time_s"] if history else 0.0
+            clock = lambda: wall_before + time.perf_counter() - started
+            if run_dir:
+                _write_metrics(run_dir / "metrics.jsonl", history)
+            naive = jax.tree.map(lambda x: x[0],
+                                 trainer.evaluate(carry.agent.actor_params, True))
+            last_epoch = train_cfg.epochs if stop_after is None else min(stop_after,
+                                                                         train_cfg.epochs)
+            bar = _progress_bar(progress, train_cfg, start_epoch)
+            eval_metrics = None
+            try:
+                for epoch in range(start_epoch + 1, last_epoch + 1):
+                    carry, tally, by_level, eval_metrics, record = _run_epoch(
+                        levels, train_cfg, sac_cfg, carry, epoch, tally, by_level, costs, clock,
+                        bar)
+                    history.append(record)
+                    _report_epoch(bar, history, run_dir)
+                    stop.cycle, stop.armed = epoch * train_cfg.eval_every, True
+                    due = _checkpoint_due(train_cfg, epoch, last_epoch) or stop.requested
+                    if store and due:
+                        store.save(epoch, carry, {**meta, "epoch": epoch, "history": history})
+                    if stop.requested:
+                        raise Stopped(stop.requested, stop.cycle)
+            finally:
+                bar.close()
     finally:
-        bar.close()
         levels.close()
         if store:
             store.close()
@@ -334,14 +368,15 @@ def _run_cycle(trainer: Trainer, explorer: Explorer, train_cfg: TrainConfig,
     return carry, tally, cycle_metrics, update_metrics
 
 
-def _report_epoch(bar, record: dict, run_dir: Path | None) -> None:
-    """The epoch's score (and, where a search ran, the puzzles solved) on the progress bar,
-    its record appended to metrics.jsonl."""
+def _report_epoch(bar, history: list[dict], run_dir: Path | None) -> None:
+    """The last epoch's score (and, where a search ran, the puzzles solved) on the progress
+    bar, metrics.jsonl rewritten with it."""
+    record = history[-1]
     bar.set_postfix(score=f"{record['score_mean']:.1f}", **(
         {"solved": f"{record['puzzles_solved']}/{record['puzzles_found']}"}
         if record["lf_samples"] else {}))
     if run_dir:
-        _append_metrics(run_dir / "metrics.jsonl", record)
+        _write_metrics(run_dir / "metrics.jsonl", history)
 
 
 def _checkpoint_due(train_cfg: TrainConfig, epoch: int, last_epoch: int) -> bool:
