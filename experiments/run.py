@@ -32,7 +32,7 @@ from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationErr
 
 from experiments.conf import register
 from mfsjax.rundir import RunDirError, RunLock, claim, write_atomic
-from mfsjax.stopping import Stopped
+from mfsjax.stopping import Stopped, StopSignals
 from mfsjax.validation import ConfigError
 
 register()
@@ -72,7 +72,7 @@ def main(cfg: DictConfig) -> None:
     module = importlib.import_module(f"experiments.{cfg.experiment.name}")
     with contextlib.redirect_stdout(_LogLines(sys.stdout)):
         try:
-            with RunLock(run_dir):
+            with RunLock(run_dir), StopSignals():  # Ctrl-C before training: one line too
                 removed = claim(run_dir, cfg.resume, cfg.overwrite)
                 if removed:
                     print(f"overwrite=true: removed {', '.join(removed)} from {run_dir}")

@@ -219,3 +219,62 @@ def test_a_run_directory_is_not_overwritten_by_accident(runs, trainer, tmp_path,
         "overwrite=true: removed metrics.jsonl, checkpoints, actor.msgpack")
     assert results["epochs"] == [1]
     assert np.asarray(json.loads((run_dir / "metrics.jsonl").read_text())["score"]).shape == (2,)
+
+
+# the runner in a subprocess: 100 epochs of test_train's shapes, long enough to signal mid-run
+RUNNER = [sys.executable, "-m", "experiments.run", "experiment=train", "seeds=2",
+          "sim.n_vehicles=2", "sim.n_laser=8", "sim.substeps=2", "sim.max_steps=20",
+          "agent.hidden=[32,32]", "agent.batch_size=32", "agent.buffer_size=1000",
+          "agent.warmup_steps=20", "train.cycles=200", "train.eval_every=2",
+          "train.steps_per_cycle=20", "train.updates_per_cycle=4", "train.eval_episodes=2",
+          "train.num_envs=2", "train.checkpoint_every=25", "experiment.plot=false"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(run_dir: Path, *extra: str, signum=None, when=None) -> subprocess.CompletedProcess:
+    """The runner into run_dir; with signum, sent once when(run_dir, stderr so far) holds."""
+    log = run_dir.parent / f"{run_dir.name}.stderr"
+    with open(log, "w") as err:
+        process = subprocess.Popen([*RUNNER, f"hydra.run.dir={run_dir}", *extra], cwd=ROOT,
+                                   stdout=subprocess.DEVNULL, stderr=err, text=True)
+        if signum is not None:
+            while process.poll() is None and not when(run_dir, log.read_text()):
+                time.sleep(0.05)
+            process.send_signal(signum)
+        process.wait(timeout=600)
+    return subprocess.CompletedProcess(process.args, process.returncode, "", log.read_text())
+
+
+def _epochs(run_dir: Path) -> int:
+    path = run_dir / "metrics.jsonl"
+    return len(path.read_text().splitlines()) if path.exists() else 0
+
+
+@pytest.mark.slow
+def test_signals_stop_after_a_checkpoint_and_resume_to_the_uninterrupted_end(tmp_path):
+    reference = _run(tmp_path / "reference")
+    assert reference.returncode == 0, reference.stderr
+    scores = json.loads((tmp_path / "reference/results.json").read_text())["scores"]
+    for signum, code in ((signal.SIGTERM, 143), (signal.SIGINT, 130)):
+        run_dir = tmp_path / signal.Signals(signum).name
+        stopped = _run(run_dir, signum=signum, when=lambda d, err: _epochs(d) >= 3)
+        last = stopped.stderr.strip().splitlines()[-1]
+        assert stopped.returncode == code, stopped.stderr
+        assert "Traceback" not in stopped.stderr, stopped.stderr
+        epochs = _epochs(run_dir)
+        assert 3 <= epochs < 100
+        assert last == (f"stopped by {signal.Signals(signum).name} at cycle {2 * epochs}; "
+                        f"resume with resume=true")
+        resumed = _run(run_dir, "resume=true")
+        assert resumed.returncode == 0, resumed.stderr
+        assert json.loads((run_dir / "results.json").read_text())["scores"] == scores
+
+
+@pytest.mark.slow
+def test_sigint_while_compiling_is_one_line(tmp_path):
+    stopped = _run(tmp_path, signum=signal.SIGINT, when=lambda d, err: "0%|" in err)
+    assert stopped.returncode == 130, stopped.stderr
+    assert "Traceback" not in stopped.stderr, stopped.stderr
+    assert stopped.stderr.strip().splitlines()[-1] == (
+        "stopped by SIGINT at cycle 0; resume with resume=true")
+    assert _epochs(tmp_path) == 0
