@@ -147,8 +147,12 @@ def _damage(path: Path, how: str) -> None:
                          + data[mid + 16:])
 
 
-@pytest.mark.parametrize("kind, how", [("data", "flipped"), ("manifest", "truncated"),
-                                       ("meta", "missing"), ("array metadata", "flipped")])
+@pytest.mark.parametrize("kind, how", [
+    ("data", "flipped"), ("manifest", "truncated"),
+    pytest.param("meta", "missing", marks=pytest.mark.slow),
+    pytest.param("array metadata", "flipped", marks=pytest.mark.slow),
+    pytest.param("data", "missing", marks=pytest.mark.slow),
+    pytest.param("meta", "truncated", marks=pytest.mark.slow)])
 def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous(runs, trainer, tmp_path, kind,
                                                                 how, capfd):
     reference, stopped = runs

@@ -171,6 +171,7 @@ def test_switch_observes_at_the_new_level_and_empties_the_buffer_on_request(refe
     np.testing.assert_allclose(np.asarray(kept.obs)[1, 0], expected, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_resume_in_mid_schedule_is_exact(reference, trainers, tmp_path):
     results, carry, _ = reference
     for stop in (1, 2):  # before the epoch that starts with a switch, and after the one with one
