@@ -16,6 +16,7 @@ from hydra.errors import ConfigCompositionException
 from experiments import train as experiments_train
 from experiments.conf import register
 from mfsjax.rollout import EpochOutputs
+from mfsjax.rundir import RunDirError
 from mfsjax.sac import SACConfig, UpdateMetrics
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig, make_trainer, raise_if_nonfinite_epoch, seed_keys, train
@@ -71,7 +72,7 @@ def test_outputs_shapes_and_counts(reference):
     assert int(carry.agent.updates[0]) == TRAIN.cycles * TRAIN.updates_per_cycle
     assert int(carry.buffer.size[0]) == TRAIN.cycles * 20 * 2 * SIM.n_vehicles
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()) == \
-        ["3"]  # keep_checkpoints=1
+        ["2", "3"]  # keep_checkpoints=2: the previous one for a corrupt newest
 
 
 def ks_uniform(x) -> float:
@@ -147,7 +148,7 @@ def test_resume_ends_exactly_where_the_uninterrupted_run_ends(trainer, reference
 
 def test_resume_refuses_another_configuration(trainer, reference):
     _, _, run_dir = reference
-    with pytest.raises(ValueError, match="another configuration"):
+    with pytest.raises(RunDirError, match="has other settings: train.seed: 1 now, 0 in the run"):
         train(TRAIN.replace(seed=1), SIM, SAC_CFG, run_dir=run_dir, resume=True,
               progress=False, trainer=trainer)
 
