@@ -260,6 +260,10 @@ def page(analysis: dict, command: str) -> str:
         "(docs/results/fidelity_cost.json, `experiment=fidelity_cost experiment.train=false`); "
         f"{analysis['measured_us_per_transition']}.",
         "- cost=samples: every simulated transition counts one, LF search steps included.",
+        "- Wall-clock seconds are each run's own, on the 2-core VM its provenance names, at the "
+        "load it names (runs shared the machine with others at loads of about 2 to 6), so they "
+        "compare within a factor of about 1.5; runs whose file has no wall time by epoch are "
+        "read as spending it evenly.",
         "- Costs are in HF-sample equivalents (one 128-ray transition costs 1). \"x sac20\" is "
         "cost / the 20-update SAC's cost, with the 95% bootstrap interval over seeds and the "
         "one-sided permutation p of the saving.", "",
