@@ -27,6 +27,7 @@ from mfsjax.sac import SACConfig, buffer_init, make_sac
 from mfsjax.tally import Tally
 from mfsjax.train import EVAL_SEED, TrainConfig, make_trainer, train
 from mfsjax.train.trainer import _store_seed
+from tests import golden
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = sim.SimConfig(n_vehicles=3, n_laser=8, substeps=2, max_steps=20)
@@ -422,3 +423,7 @@ def test_compile_transfers_changes_nothing_and_leaves_nothing_to_compile(trainer
     traces = trainer.mfs.traces
     for rows in (1, 2, 3):  # rows_bucket of 1..3 environments: 1, 2 and (capped at E) 3
         assert traces[f"resolve/{rows}"] == traces[f"paused_puzzles/{rows}"] == 1, traces
+
+
+def test_golden_run(reference):
+    golden.check("mfs", reference.results)

@@ -20,6 +20,7 @@ from mfsjax.rundir import RunDirError
 from mfsjax.sac import SACConfig, UpdateMetrics
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig, make_trainer, raise_if_nonfinite_epoch, seed_keys, train
+from tests import golden
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20)
@@ -325,3 +326,7 @@ def test_runner_exits_on_bad_overrides_naming_field_value_and_allowed(override, 
     assert out.returncode != 0
     assert message in out.stderr, out.stderr[-2000:]
     assert not (tmp_path / "results.json").exists()
+
+
+def test_golden_run(reference):
+    golden.check("sac", reference[0])

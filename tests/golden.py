@@ -1,6 +1,6 @@
 """Golden runs: the exact scores and sample counts of a small fixed-seed run of methods sac and
-mfs (test_train's and test_mfs's configurations, whose programs the session has compiled
-already), pinned by the sha256 of their JSON.
+mfs (test_train's and test_mfs's reference runs), pinned by the sha256 of their JSON; the
+tests that check them sit beside those runs, which the session computes anyway.
 
 A refactor leaves them to the bit. A change that alters them updates the pin in its own
 commit, and the commit message says why. The pins hold for the test session's XLA flags
@@ -11,11 +11,6 @@ flags may round differently, and the failure prints the new digest and the value
 import hashlib
 import json
 
-import pytest
-
-from mfsjax.train import train
-from tests import test_mfs, test_train
-
 PINNED = {
     "sac": "d64b2cd18bea49a05473999266ed41d0c81b0df509226a7712f7b72fccbacfb7",
     "mfs": "9c900edb375d1b4374d1e917e4ae2833cd49f88892d58973970cec4bd6bf0781",
@@ -23,21 +18,11 @@ PINNED = {
 KEYS = ("scores", "hf_samples", "lf_samples", "puzzles_found")  # per epoch, seeds' means
 
 
-def golden_run(method: str) -> dict:
-    """The run's pinned values: scores (epochs x seeds) and counts per epoch."""
-    if method == "sac":
-        results, _ = train(test_train.TRAIN, test_train.SIM, test_train.SAC_CFG, progress=False)
-    else:
-        results, _ = train(test_mfs.TRAIN, test_mfs.SIM, test_mfs.SAC_CFG, progress=False,
-                           trainer=test_mfs.mfs_trainer(), mfs_cfg=test_mfs.MFS_CFG)
-    return {key: results[key] for key in KEYS}
-
-
-@pytest.mark.parametrize("method", sorted(PINNED))
-def test_a_fixed_seed_run_gives_its_pinned_scores_and_counts(method):
-    values = golden_run(method)
+def check(method: str, results: dict) -> None:
+    """Assert that a run's pinned values hash to PINNED[method]."""
+    values = {key: results[key] for key in KEYS}
     digest = hashlib.sha256(json.dumps(values).encode()).hexdigest()
     assert digest == PINNED[method], (
         f"the {method} golden run changed: new digest {digest} (pinned {PINNED[method]}); "
         f"its values: {json.dumps(values)}. If the change is meant, set PINNED[{method!r}] to "
-        f"the new digest in a commit of its own whose message says why.")
+        f"the new digest in tests/golden.py, in a commit of its own whose message says why.")
