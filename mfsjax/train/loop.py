@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfsjax import fidelity, mfs, sim
+from mfsjax.loggers import Logger
 from mfsjax.mfs import MFSConfig
 from mfsjax.rollout import EpochOutputs, Explorer, TrainCarry, Trajectory, sac_explorer
 from mfsjax.rundir import RunLock, claim
@@ -170,7 +171,8 @@ def make_levels(trainers: tuple[Trainer, ...], train_cfg: TrainConfig, sim_cfg: 
 def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
           run_dir: Path | None = None, resume: bool = False, stop_after: int | None = None,
           progress: bool = True, trainer: Trainer | tuple[Trainer, ...] | None = None,
-          mfs_cfg: MFSConfig | None = None, overwrite: bool = False) -> tuple[dict, TrainCarry]:
+          mfs_cfg: MFSConfig | None = None, overwrite: bool = False,
+          logger: Logger | None = None) -> tuple[dict, TrainCarry]:
     """Train `train_cfg.seeds` seeds together; returns (results dict, final TrainCarry).
 
     With run_dir: metrics.jsonl (one line per epoch), orbax checkpoints in checkpoints/, and
@@ -183,6 +185,8 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
     after the epoch in progress, checkpointed, by raising `mfsjax.stopping.Stopped`.
     trainer: `make_trainers`' (one Trainer for a run with one level), None: made here.
     mfs_cfg: the `mfsjax.mfs.MFSConfig` of methods mfs and expert (None: the default one).
+    logger: a `mfsjax.loggers.Logger` handed each epoch's record after metrics.jsonl, at step
+    = the epoch's cycles (None: none); the caller closes it.
     """
     mfs_cfg = MFSConfig() if mfs_cfg is None else mfs_cfg
     check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
@@ -190,7 +194,7 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
         raise ConfigError("", "resume", resume, "with a run directory to resume from")
     if run_dir is None:
         return _train(train_cfg, sim_cfg, sac_cfg, None, False, stop_after, progress, trainer,
-                      mfs_cfg)
+                      mfs_cfg, logger)
     with RunLock(run_dir) as lock:
         if lock.taken_over:
             print(f"took over {lock.path} from process {lock.taken_over}, which is gone",
@@ -199,12 +203,12 @@ def train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
         if removed:
             print(f"overwrite=true: removed {', '.join(removed)} from {run_dir}", file=sys.stderr)
         return _train(train_cfg, sim_cfg, sac_cfg, Path(run_dir), resume, stop_after, progress,
-                      trainer, mfs_cfg)
+                      trainer, mfs_cfg, logger)
 
 
 def _train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
            run_dir: Path | None, resume: bool, stop_after: int | None, progress: bool, trainer,
-           mfs_cfg: MFSConfig) -> tuple[dict, TrainCarry]:
+           mfs_cfg: MFSConfig, logger: Logger | None = None) -> tuple[dict, TrainCarry]:
     """`train` once its run directory is claimed."""
     started = time.perf_counter()
     trainers = _trainers(trainer, train_cfg, sim_cfg, sac_cfg, mfs_cfg)
@@ -236,6 +240,8 @@ def _train(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
                         bar)
                     history.append(record)
                     _report_epoch(bar, history, run_dir)
+                    if logger is not None:
+                        logger.log(record, record["cycles"])
                     stop.cycle, stop.armed = epoch * train_cfg.eval_every, True
                     due = _checkpoint_due(train_cfg, epoch, last_epoch) or stop.requested
                     if store and due:
