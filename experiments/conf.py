@@ -5,7 +5,8 @@ ExperimentConfig whose `name` is the module's) and `run(cfg, run_dir) -> dict`. 
 adding its name to EXPERIMENTS.
 
 Top-level fields shared by the training experiments: `method`, `seed` (the first seed),
-`seeds` (how many are trained together in one process), `resume`, the `train` node (the
+`seeds` (how many are trained together in one process), `resume`, `overwrite`, `logger`
+(`none|tensorboard|wandb`: where each epoch goes besides metrics.jsonl), the `train` node (the
 protocol: cycles, num_envs, eval_every, checkpoint_every, ...) and the `mfs` group (the
 settings of methods mfs and expert, `mfsjax.mfs.MFSConfig`), whose presets are `mfs=paper`
 (Algorithm 1 as the paper states it: every crash searched, a failed search's crash stands,
@@ -25,11 +26,13 @@ from __future__ import annotations
 import dataclasses
 import importlib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from mfsjax.loggers import Logger, make_logger
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
@@ -103,6 +106,7 @@ class RunConfig:
     method: str = "sac"
     resume: bool = False  # continue the run in hydra.run.dir from its newest checkpoint
     overwrite: bool = False  # start over in a hydra.run.dir that holds a run (removing it)
+    logger: str = "none"  # also log each epoch to none|tensorboard|wandb (`mfsjax.loggers`)
     train: Any = field(default_factory=TrainNode)
     mfs: Any = MISSING
 
@@ -127,6 +131,13 @@ def register() -> ConfigStore:
 def to_dataclass(cls, node: DictConfig):
     """Build (and so validate) one of the library's frozen configs from a config node."""
     return cls(**OmegaConf.to_container(node, resolve=True))
+
+
+def run_logger(cfg: DictConfig, run_dir: Path, method: str) -> Logger:
+    """The `cfg.logger` logger of one method's training in the runner's run_dir, with the
+    resolved config (its method set to this one's) as the run's hyperparameters."""
+    config = {**OmegaConf.to_container(cfg, resolve=True), "method": method}
+    return make_logger(cfg.logger, run_dir, config, method)
 
 
 def train_config(cfg: DictConfig) -> TrainConfig:

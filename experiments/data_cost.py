@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.conf import ExperimentConfig, to_dataclass, train_config
+from experiments.conf import ExperimentConfig, run_logger, to_dataclass, train_config
 from experiments.tables import markdown_table
 from mfsjax.fidelity import COST_MODELS, PAPER_MODEL_NOTE, data_cost, level_costs, level_name
 from mfsjax.mfs import MFSConfig
@@ -148,8 +148,10 @@ def run(cfg, run_dir: Path) -> dict:
         method_cfg = mfs_cfg
         if method == "expert":  # the paper's expert: the mfs seed with the best final score
             method_cfg = mfs_cfg.replace(expert_path=runs["mfs"]["actor"]["path"])
-        runs[method], _ = train(base.replace(method=method), sim_cfg, sac_cfg,
-                                run_dir=run_dir / method, mfs_cfg=method_cfg, resume=cfg.resume)
+        with run_logger(cfg, run_dir, method) as logger:
+            runs[method], _ = train(base.replace(method=method), sim_cfg, sac_cfg,
+                                    run_dir=run_dir / method, mfs_cfg=method_cfg,
+                                    resume=cfg.resume, logger=logger)
         runs[method]["hf_samples_by_seed"] = per_seed_hf(run_dir / method)
     results = summarise(runs, exp, sim_cfg, base)
     results["wall_time_s"] = time.perf_counter() - started

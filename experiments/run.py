@@ -31,6 +31,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
 from experiments.conf import register
+from mfsjax.loggers import LoggerUnavailable, check_kind
 from mfsjax.rundir import RunDirError, RunLock, claim, write_atomic
 from mfsjax.stopping import Stopped, StopSignals
 from mfsjax.validation import ConfigError
@@ -72,6 +73,7 @@ def main(cfg: DictConfig) -> None:
     module = importlib.import_module(f"experiments.{cfg.experiment.name}")
     with contextlib.redirect_stdout(_LogLines(sys.stdout)):
         try:
+            check_kind(cfg.logger)
             with RunLock(run_dir), StopSignals():  # Ctrl-C before training: one line too
                 removed = claim(run_dir, cfg.resume, cfg.overwrite)
                 if removed:
@@ -79,7 +81,7 @@ def main(cfg: DictConfig) -> None:
                 write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
                 results = module.run(cfg, run_dir)
                 write_atomic(run_dir / "results.json", json.dumps(results, indent=2))
-        except (ConfigError, RunDirError) as error:
+        except (ConfigError, RunDirError, LoggerUnavailable) as error:
             _exit(f"error: {error}", 2)
         except Stopped as stopped:
             _exit(str(stopped), stopped.exit_code)

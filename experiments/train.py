@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments.conf import ExperimentConfig, to_dataclass, train_config
+from experiments.conf import ExperimentConfig, run_logger, to_dataclass, train_config
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
@@ -31,8 +31,9 @@ def run(cfg, run_dir: Path) -> dict:
     train_cfg = train_config(cfg)
     mfs_cfg = to_dataclass(MFSConfig, cfg.mfs)
     check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
-    results, _ = train(train_cfg, sim_cfg, sac_cfg, run_dir=run_dir, resume=cfg.resume,
-                       mfs_cfg=mfs_cfg)
+    with run_logger(cfg, run_dir, train_cfg.method) as logger:
+        results, _ = train(train_cfg, sim_cfg, sac_cfg, run_dir=run_dir, resume=cfg.resume,
+                           mfs_cfg=mfs_cfg, logger=logger)
     if cfg.experiment.plot:
         plot_scores([results], run_dir / "scores.png",
                     title=f"{train_cfg.method}, {sim_cfg.n_vehicles} vehicles, "
