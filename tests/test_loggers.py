@@ -171,26 +171,3 @@ def test_runner_refuses_an_unknown_logger_in_one_line(tmp_path):
     assert out.stderr == ("error: logger='nope' is invalid: allowed one of "
                           "('none', 'tensorboard', 'wandb')\n"), out.stderr[-2000:]
     assert not (tmp_path / "config.yaml").exists()
-
-
-class FakeLogger:
-    """Keeps what train() hands it."""
-
-    def __init__(self):
-        self.calls = []
-
-    def log(self, record: dict, step: int) -> None:
-        self.calls.append((record, step))
-
-
-def test_train_hands_each_epoch_record_to_its_logger(tmp_path):
-    """test_train's tiny run (3 epochs of 2 cycles): one call per epoch, after its
-    metrics.jsonl line, with that line's record and step = its cycles."""
-    from mfsjax.train import train
-    from tests.test_train import SAC_CFG, SIM, TRAIN
-
-    logger = FakeLogger()
-    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, progress=False, logger=logger)
-    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert [step for _, step in logger.calls] == [2, 4, 6]
-    assert [record for record, _ in logger.calls] == lines

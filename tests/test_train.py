@@ -330,3 +330,15 @@ def test_runner_exits_on_bad_overrides_naming_field_value_and_allowed(override, 
 
 def test_golden_run(reference):
     golden.check("sac", reference[0])
+
+
+def test_train_hands_each_epoch_record_to_its_logger(trainer, tmp_path):
+    """One call per epoch, after its metrics.jsonl line, with that line's record and step =
+    its cycles (`mfsjax.loggers`)."""
+    calls = []
+    logger = type("Fake", (), {"log": lambda self, record, step: calls.append((record, step)),
+                               "close": lambda self, failed=False: None})()
+    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, progress=False, trainer=trainer, logger=logger)
+    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [step for _, step in calls] == [2, 4, 6]
+    assert [record for record, _ in calls] == lines
