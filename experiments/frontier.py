@@ -258,8 +258,12 @@ def page(analysis: dict, command: str) -> str:
         f"- cost=paper: {analysis['paper_model']}. A search's LF steps cost the 0-ray figure.",
         "- cost=measured: our simulator's microseconds per transition at each level "
         "(docs/results/fidelity_cost.json, `experiment=fidelity_cost experiment.train=false`); "
-        f"{analysis['measured_us_per_transition']}.",
+        + ", ".join(f"{name} {us:.1f} us" for name, us in
+                    (analysis["measured_us_per_transition"] or {}).items()) + ".",
         "- cost=samples: every simulated transition counts one, LF search steps included.",
+        *(f"- {p['name']}: its file keeps no LF steps by epoch, so its costs leave its searches "
+          "out (at the paper's 36x, an MFS run's LF steps cost about 0.1% of its HF ones)."
+          for p in analysis["points"] if p["lf_by_epoch_missing"]),
         "- Wall-clock seconds are each run's own, on the 2-core VM its provenance names, at the "
         "load it names (runs shared the machine with others at loads of about 2 to 6), so they "
         "compare within a factor of about 1.5; runs whose file has no wall time by epoch are "
