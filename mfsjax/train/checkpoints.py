@@ -115,6 +115,7 @@ class CheckpointStore:
                     raise ValueError("its arrays differ from the digest saved with them")
                 return out.state, out.meta
             except Exception as error:  # noqa: BLE001 - any unreadable file means the same
+                _quiet_closed_loop()
                 older = f"resuming from checkpoint {steps[i + 1]}" if i + 1 < len(steps) else (
                     "no older checkpoint")
                 print(f"checkpoint {step} in {self._manager.directory} cannot be restored "
@@ -153,6 +154,21 @@ def _held_stderr():
             sys.stderr.flush()
             os.dup2(saved, 2)
             os.close(saved)
+
+
+def _quiet_closed_loop() -> None:
+    """Drop the "Event loop is closed" errors that a failed read's late callbacks raise where
+    nothing can catch them (sys.unraisablehook); every other one still reaches the old hook."""
+    previous = sys.unraisablehook
+    if getattr(previous, "quiet_closed_loop", False):
+        return
+
+    def hook(unraisable):
+        if not (isinstance(unraisable.exc_value, RuntimeError)
+                and str(unraisable.exc_value) == "Event loop is closed"):
+            previous(unraisable)
+    hook.quiet_closed_loop = True
+    sys.unraisablehook = hook
 
 
 def _reason(error: Exception) -> str:
