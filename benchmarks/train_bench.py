@@ -150,6 +150,11 @@ def make_vmas_vec_env(num_envs: int, sim_cfg: SimConfig, max_steps: int, seed: i
                         lidar_range=sim_cfg.laser_range, agent_radius=sim_cfg.vehicle_radius,
                         world_spawning_x=sim_cfg.arena_half_size,
                         world_spawning_y=sim_cfg.arena_half_size)
+    return _vmas_vec_env(env, num_envs, n, VecEnv, gym, torch)
+
+
+def _vmas_vec_env(env, num_envs: int, n: int, VecEnv, gym, torch):
+    """The SB3 VecEnv over a VMAS environment of num_envs environments of n agents."""
     obs_dim = env.observation_space[0].shape[0]
     u_range = float(env.agents[0].u_range)
 
