@@ -213,7 +213,7 @@ def plot(analysis: dict, out: Path) -> None:
                                              "(HF-sample equivalents)"),
                            (axes[1], "wall", "wall-clock seconds to the threshold "
                                              "(simulation + learning)")):
-        for p in analysis["points"]:
+        for i, p in enumerate(analysis["points"]):
             r = p["reach"]
             x = r["cost"]["paper"] if key == "paper" else r["wall_s"]
             reached = x is not None
@@ -225,7 +225,8 @@ def plot(analysis: dict, out: Path) -> None:
                         mfc=None if reached else "none", capsize=3,
                         color="black" if single else None, label=None)
             ax.annotate(f"{p['method']} u{p['updates']} {p['schedule']}", (x, r["final_score"]),
-                        textcoords="offset points", xytext=(5, 4), fontsize=7)
+                        textcoords="offset points", xytext=(5, (4, -10, 14)[i % 3]),
+                        fontsize=7)  # labels of nearby points staggered
         ax.axhline(analysis["threshold"], color="grey", ls="--", lw=0.8)
         ax.set(xlabel=label, ylabel="final HF score (mean +- std over seeds)")
         ax.set_xscale("log")
