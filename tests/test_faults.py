@@ -17,11 +17,10 @@ import pytest
 
 from mfsjax import rundir
 from mfsjax.rundir import RunDirError, RunLock, claim, differences, write_atomic
-from mfsjax.sac import SACConfig
-from mfsjax.sim import SimConfig
 from mfsjax.stopping import Stopped, StopSignals
-from mfsjax.train import TrainConfig, make_trainer, train
+from mfsjax.train import make_trainer, train
 from mfsjax.train.checkpoints import CheckpointError
+from tests.test_train import SAC_CFG, SIM, TRAIN  # its shapes, protocol and compiled programs
 
 
 def test_a_failed_write_leaves_the_old_file_whole(tmp_path, monkeypatch):
@@ -106,10 +105,6 @@ def test_a_signal_before_the_first_epoch_stops_at_once_and_later_ones_wait():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
 
 
-SIM = SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20)  # test_train's shapes
-SAC_CFG = SACConfig(hidden=(32, 32), batch_size=32, buffer_size=1000, warmup_steps=20)
-TRAIN = TrainConfig(seeds=2, cycles=6, eval_every=2, steps_per_cycle=20, updates_per_cycle=4,
-                    eval_episodes=2, num_envs=2, checkpoint_every=1)
 
 
 @pytest.fixture(scope="module")

@@ -25,14 +25,13 @@ from mfsjax.train import (
     train,
 )
 from mfsjax.validation import ConfigError
+from tests import test_train
+from tests.test_train import SAC_CFG, SIM
 
-SIM = SimConfig(n_vehicles=2, n_laser=8, substeps=2, max_steps=20)
-SAC_CFG = SACConfig(hidden=(32, 32), batch_size=32, buffer_size=1000, warmup_steps=20)
 # 6 cycles of 2 per epoch: LF trains cycles 0-1 (epoch 1), 4 rays cycle 2, and the HF level
 # cycles 3-5, so epoch 2 switches in its middle and epoch 2 starts with a switch
 SCHEDULE = ((0, 1, 0.25), (4, 2, 0.5), (8, 2, 1.0))
-TRAIN = TrainConfig(seeds=2, cycles=6, eval_every=2, steps_per_cycle=20, updates_per_cycle=4,
-                    eval_episodes=2, num_envs=2, checkpoint_every=1, fidelity=SCHEDULE)
+TRAIN = test_train.TRAIN.replace(fidelity=SCHEDULE)  # test_train's shapes and protocol
 
 
 def test_level_of_each_cycle():

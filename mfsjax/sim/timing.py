@@ -18,9 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfsjax import sim
+from mfsjax.fidelity import PAPER_SECONDS
 
 HF_SUBSTEPS = 10
-PAPER_EPISODE_SECONDS = {0: 6.11 / 36, 8: 6.11 / 7, 32: None, 128: 6.11}  # paper Fig. 9
+PAPER_EPISODE_SECONDS = {**PAPER_SECONDS, 32: None}  # paper Fig. 9, the cost model's figures
 
 
 class Fidelity(NamedTuple):
