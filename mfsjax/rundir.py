@@ -14,7 +14,9 @@ import socket
 from pathlib import Path
 
 LOCK = ".lock"
-RUN_FILES = ("metrics.jsonl", "results.json", "checkpoints")  # what makes a directory a run's
+# what makes a directory a run's: its records, checkpoints and the loggers' folders (a new run
+# beside old event files would draw both as one curve)
+RUN_FILES = ("metrics.jsonl", "results.json", "checkpoints", "tensorboard", "wandb")
 
 
 class RunDirError(RuntimeError):

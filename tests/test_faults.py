@@ -40,19 +40,20 @@ def test_a_directory_holding_a_run_is_refused_unless_resumed_or_overwritten(tmp_
     assert claim(tmp_path, resume=False, overwrite=False) == []  # empty: fine
     (tmp_path / "metrics.jsonl").write_text("{}\n")
     (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "tensorboard" / "sac").mkdir(parents=True)
     (tmp_path / "actor.msgpack").write_bytes(b"x")
     (tmp_path / "config.yaml").write_text("kept")
     with pytest.raises(RunDirError) as error:
         claim(tmp_path, resume=False, overwrite=False)
     assert str(error.value) == (f"{tmp_path} holds a run (metrics.jsonl, checkpoints, "
-                                f"actor.msgpack): resume=true continues it, overwrite=true "
-                                f"starts over")
+                                f"tensorboard, actor.msgpack): resume=true continues it, "
+                                f"overwrite=true starts over")
     assert claim(tmp_path, resume=True, overwrite=False) == []
     assert (tmp_path / "metrics.jsonl").exists()
     with pytest.raises(RunDirError, match="together are invalid"):
         claim(tmp_path, resume=True, overwrite=True)
     assert claim(tmp_path, resume=False, overwrite=True) == ["metrics.jsonl", "checkpoints",
-                                                             "actor.msgpack"]
+                                                             "tensorboard", "actor.msgpack"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["config.yaml"]
 
 
@@ -91,6 +92,7 @@ def test_differences_name_each_field_with_both_values():
 
 
 def test_a_signal_before_the_first_epoch_stops_at_once_and_later_ones_wait():
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN in a background job, not Python's own
     with StopSignals(cycle=4) as stop:
         with pytest.raises(Stopped) as stopped:
             os.kill(os.getpid(), signal.SIGTERM)
@@ -102,7 +104,7 @@ def test_a_signal_before_the_first_epoch_stops_at_once_and_later_ones_wait():
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.1)
         assert stop.requested == signal.SIGINT and Stopped(stop.requested, 0).exit_code == 130
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) is before  # restored
 
 
 
