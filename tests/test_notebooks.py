@@ -1,20 +1,22 @@
-"""Every notebook in notebooks/ runs top to bottom without an error, and what it computed holds:
-after its last cell, one more cell (run in the notebook's kernel) prints its variables as JSON,
-which the test checks against a second way of knowing (the NumPy twin, a fresh search in this
-process, counts the protocol fixes). Slow: the kernels start JAX and notebook 03 trains."""
+"""Every notebook in notebooks/ is stored with its outputs (fast: every cell that draws has one,
+and the file stays small), and runs top to bottom without an error with what it computed
+holding: after its last cell, one more cell (run in the notebook's kernel) prints its variables
+as JSON, which the test checks against a second way of knowing (the NumPy twin, a fresh search
+in this process, counts the protocol fixes). Slow: the kernels start JAX and notebook 03 trains."""
 
 import json
+import re
 from pathlib import Path
 
 import nbformat
 import numpy as np
 import pytest
-from nbclient import NotebookClient
 
-pytestmark = pytest.mark.slow
+from experiments.notebooks import MAX_BYTES, NOTEBOOKS, execute
 
-NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
-CELL_TIMEOUT_S = 300
+NOTEBOOK_PATHS = sorted(NOTEBOOKS.glob("*.ipynb"))
+DRAWS = re.compile(r"plt\.show\(\)|display\(|plot_scores\(")  # a cell that shows a picture or table
+SHOWN = ("image/png", "image/gif", "text/markdown")
 MARK = "NOTEBOOK-VALUES "
 
 # the cell appended to each notebook: it prints what the checks below read
@@ -54,9 +56,7 @@ def run_notebook(path: Path, monkeypatch) -> dict:
     notebook = nbformat.read(path, as_version=4)
     probe = f"import json as json\nimport numpy as np\nMARK = {MARK!r}\n" + PROBES[path.name]
     notebook.cells.append(nbformat.v4.new_code_cell(probe))
-    client = NotebookClient(notebook, timeout=CELL_TIMEOUT_S, kernel_name="python3",
-                            resources={"metadata": {"path": str(path.parent)}})
-    client.execute()  # raises CellExecutionError, with the cell and traceback, on an error
+    execute(notebook, path.parent)
     text = "".join(out.get("text", "") for out in notebook.cells[-1].outputs
                    if out.output_type == "stream")
     line = next(line for line in text.splitlines() if line.startswith(MARK))
@@ -64,12 +64,26 @@ def run_notebook(path: Path, monkeypatch) -> dict:
 
 
 def test_every_notebook_has_a_probe():
-    assert {p.name for p in NOTEBOOKS} == set(PROBES)
+    assert {p.name for p in NOTEBOOK_PATHS} == set(PROBES)
 
 
+@pytest.mark.parametrize("path", NOTEBOOK_PATHS, ids=lambda p: p.stem)
+def test_drawing_cells_have_stored_outputs(path):
+    """`python -m experiments.notebooks` stored what every drawing cell shows, and no error."""
+    assert path.stat().st_size <= MAX_BYTES
+    cells = [c for c in nbformat.read(path, as_version=4).cells if c.cell_type == "code"]
+    assert not [o for c in cells for o in c.outputs if o.output_type == "error"]
+    drawing = [c for c in cells if DRAWS.search(c.source)]
+    assert drawing
+    for cell in drawing:
+        shown = {k for o in cell.outputs for k in o.get("data", {})}
+        assert shown & set(SHOWN), f"{path.name}: no stored output for\n{cell.source[:200]}"
+
+
+@pytest.mark.slow
 def test_notebook_01_simulator(monkeypatch):
     from mfsjax import sim
-    v = run_notebook(NOTEBOOKS[0], monkeypatch)
+    v = run_notebook(NOTEBOOK_PATHS[0], monkeypatch)
     cfg = sim.SimConfig()
     assert v["obs_shape"] == [cfg.n_vehicles, 2 + cfg.obs_laser_dim] == [6, 130]
     # the naive episode again, in the NumPy twin from the notebook's start state
@@ -83,9 +97,10 @@ def test_notebook_01_simulator(monkeypatch):
     assert {row["n_laser"] for row in v["throughput"]} >= {0, 128}
 
 
+@pytest.mark.slow
 def test_notebook_02_local_puzzle(monkeypatch):
     from mfsjax import puzzle, sim
-    v = run_notebook(NOTEBOOKS[1], monkeypatch)
+    v = run_notebook(NOTEBOOK_PATHS[1], monkeypatch)
     assert len(v["dep"]) >= 2 and v["t"] - v["t_start"] == puzzle.T_H
     # the same search in this process finds the same plan
     lf = sim.SimConfig(n_vehicles=4).hf().lf().replace(n_vehicles=len(v["dep"]))
@@ -97,8 +112,9 @@ def test_notebook_02_local_puzzle(monkeypatch):
     assert not set(v["crashed"]) & set(v["dep"]) and set(v["dep"]) <= set(v["arrived"])
 
 
+@pytest.mark.slow
 def test_notebook_03_training(monkeypatch):
-    v = run_notebook(NOTEBOOKS[2], monkeypatch)
+    v = run_notebook(NOTEBOOK_PATHS[2], monkeypatch)
     cycles, steps, envs, eval_every, n = v["protocol"]
     epochs = cycles // eval_every
     stored = [steps * envs * eval_every * (e + 1) for e in range(epochs)]
