@@ -5,6 +5,7 @@ NumPy twin and, when installed, VMAS's navigation scenario on CPU.
     python -m benchmarks.sim_bench --quick    # a small subset (seconds)
     PYTHONPATH=/tmp/bench python -m benchmarks.sim_bench --before mfsjax_old  # and an older copy
     python -m benchmarks.sim_bench --substeps 2   # our sub-steps at VMAS's count, not HF's 10
+    python -m benchmarks.sim_bench --jaxnav   # beside JaxNav: E 1024, 4096; 8, 32, 128 beams
 
 Each rollout step is naive policy -> step -> observe for every environment. JAX times warm calls
 of one jitted, vmapped, lax.scan-ned rollout, median of --repeats, with block_until_ready. JAX
@@ -21,13 +22,29 @@ in speed slows them alike. NumPy then steps one environment at a time, as a plai
 simulator runs; for large E it times --numpy-envs of them and scales (its rate per vehicle
 does not depend on E). Other load on the machine slows every column: the output records the
 load average.
+With --jaxnav, ours is timed instead beside JaxNav (jaxmarl 0.2.0's `jaxmarl.environments.jaxnav`,
+if importable; else its column reads '-' with the reason): the same agents and beams, a lidar
+range of laser_range (3 m), on --jaxnav-maps, `empty` (its 11 x 11 m grid with only the border
+walls) and `default` (its constructor's map, Grid-Rand-Poly: up to 30% of the interior cells
+filled at random). Its rollout is the same jitted, vmapped lax.scan of as many steps, the
+environments split over the devices as ours, with a go-to-goal action (full speed, turn rate
+the heading error clipped to max_w) read from the carried observation, and its step returns
+every agent's observation. It runs `step_env`, not `step`: `step` computes a whole reset
+(a new map and start/goal sampling in a while_loop) every step and selects it when the episode
+ends, and ours' rollout resets nothing, so that would time a reset per step that ours does
+not pay. Finished agents (crashed, arrived, time out) keep being computed and frozen by
+selects in both simulators, so a step costs the same whatever is done; start states are made
+before the clock.
 Prints tables and writes JSON (default benchmarks/results/sim_bench_<case>.json, named for E
-and the settings that change what is timed, e.g. sim_bench_e4096_0rays.json)."""
+and the settings that change what is timed, e.g. sim_bench_e4096_0rays.json or
+sim_bench_jaxnav_e1024_e4096.json)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import functools
 import importlib
 import json
 import os
@@ -35,11 +52,13 @@ import platform
 import re
 import subprocess
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 from experiments.tables import fmt, markdown_table
 from mfsjax import sim
@@ -61,6 +80,7 @@ from mfsjax.sim.timing import (
 N_VEHICLES = 4
 LASER_LEVELS = (0, 8, 32, 128)
 ENV_COUNTS = (1, 64, 1024, 4096)
+JAXNAV_ENV_COUNTS, JAXNAV_LASER_LEVELS = (1024, 4096), (8, 32, 128)  # --jaxnav's defaults
 TARGET_VEHICLE_STEPS = 3_000_000  # the speed goal at E=4096, 4 vehicles, 128 rays
 TARGET_SPEEDUP = 100
 
@@ -95,14 +115,24 @@ def numpy_seconds(cfg: sim.SimConfig, n_envs: int, steps: int, repeats: int) -> 
     return median_seconds(lambda: [numpy_episode(env, cfg, steps) for env in envs], repeats)
 
 
+def missing(modules: tuple[str, ...], what: str, install: str) -> str | None:
+    """None when every module imports (an optional peer can run), else why not."""
+    try:
+        for module in modules:
+            importlib.import_module(module)
+    except ImportError as error:
+        return f"{what} not installed ({error.name}); {install}"
+    return None
+
+
 def vmas_available() -> str | None:
     """None when VMAS can run, else why not."""
-    try:
-        import torch  # noqa: F401
-        import vmas  # noqa: F401
-    except ImportError as error:
-        return f"vmas not installed ({error.name}); pip install -e .[bench]"
-    return None
+    return missing(("torch", "vmas"), "vmas", "pip install -e .[bench]")
+
+
+def jaxnav_available() -> str | None:
+    """None when JaxNav (jaxmarl) can run, else why not."""
+    return missing(("jaxmarl.environments.jaxnav",), "jaxnav", "pip install jaxmarl==0.2.0")
 
 
 def vmas_run(n_laser: int, n_envs: int, steps: int, cfg: sim.SimConfig, threads: int = 1
@@ -133,6 +163,106 @@ def vmas_run(n_laser: int, n_envs: int, steps: int, cfg: sim.SimConfig, threads:
     return run
 
 
+JAXNAV_MAPS = ("empty", "default")
+
+
+@contextlib.contextmanager
+def jaxnav_quiet():
+    """JaxNav's warnings silenced while it is built and traced: its map's goal-distance clip
+    and its lidar's int-to-bool scatter (JAX's FutureWarning), neither of which we can fix."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", (UserWarning, FutureWarning))
+        yield
+
+
+def jaxnav_env(n_beams: int, map_name: str, cfg: sim.SimConfig):
+    """JaxNav with cfg's agents, n_beams lidar beams over 360 degrees and cfg's laser range, on
+    its default map (Grid-Rand-Poly, 11 x 11 cells of 1 m, fill 0.3) or that map emptied (fill
+    0: the border walls only); every other setting JaxNav's default."""
+    from jaxmarl.environments.jaxnav import jaxnav_env as module
+
+    maps = {"empty": {**module.MAP_PARAMS, "fill": 0.0}, "default": module.MAP_PARAMS}
+    with jaxnav_quiet():
+        return module.JaxNav(num_agents=cfg.n_vehicles, lidar_num_beams=n_beams,
+                             lidar_max_range=cfg.laser_range, map_params=maps[map_name])
+
+
+def jaxnav_rollout(env, steps: int) -> Callable:
+    """A jitted rollout of `steps` go-to-goal steps of env's step_env (no auto-reset: the module
+    docstring says why) from batched (observations (E, n, obs), states); returns the last
+    observations and the summed rewards, as ours does."""
+    key = jax.random.PRNGKey(0)  # step_env's key: JaxNav's step draws nothing from it
+
+    def go_to_goal(obs):  # obs: (n, beams + 5); [-2] is the goal's bearing / pi
+        turn = jnp.clip(obs[:, -2] * jnp.pi, -env.max_w, env.max_w)
+        return jnp.stack([jnp.full_like(turn, env.max_v), turn], axis=-1)
+
+    def one_env(obs, state):
+        def body(carry, _):
+            obs, state, total = carry
+            actions = dict(zip(env.agents, go_to_goal(obs)))
+            obs, state, reward, _, _ = env.step_env(key, state, actions)
+            return (jnp.stack([obs[a] for a in env.agents]), state,
+                    total + sum(reward.values())), None
+        (obs, _, total), _ = jax.lax.scan(body, (obs, state, jnp.float32(0)), None,
+                                          length=steps)
+        return obs, total
+    return jax.jit(jax.vmap(one_env))
+
+
+def jaxnav_starts(env, n_envs: int, seed: int = 0) -> tuple:
+    """(observations (E, n, obs), states) of n_envs JaxNav resets."""
+    with jaxnav_quiet():
+        obs, states = jax.jit(jax.vmap(env.reset))(
+            jax.random.split(jax.random.PRNGKey(seed), n_envs))
+    return jnp.stack([obs[a] for a in env.agents], axis=1), states
+
+
+def jaxnav_run(n_beams: int, map_name: str, n_envs: int, steps: int, cfg: sim.SimConfig
+               ) -> Callable[[], object]:
+    """One blocking call of JaxNav's rollout over n_envs environments split over the local
+    devices, as ours' are."""
+    env = jaxnav_env(n_beams, map_name, cfg)
+    starts = split_envs(jaxnav_starts(env, n_envs))
+    with jaxnav_quiet():
+        rollout = jaxnav_rollout(env, steps).lower(*starts).compile()
+    return lambda: jax.block_until_ready(rollout(*starts))
+
+
+def vehicle_rates(n_vehicles: int, seconds: float, n_envs: int, steps: int
+                  ) -> tuple[float, float]:
+    """(vehicle-steps per second, microseconds per environment step) of one timed rollout."""
+    return n_vehicles * n_envs * steps / seconds, 1e6 * seconds / (n_envs * steps)
+
+
+class JaxNavRow(NamedTuple):
+    """Ours and JaxNav at one map, beam count and E, timed in turn."""
+
+    map: str
+    n_laser: int
+    substeps: int  # ours'; JaxNav integrates one Euler step of 0.1 s
+    n_envs: int
+    steps: int
+    jax_vehicle_steps_per_s: float
+    jaxnav_vehicle_steps_per_s: float | None
+    ours_over_jaxnav: float | None
+    jax_devices: int
+
+
+def jaxnav_row(n_laser: int, map_name: str, n_envs: int, args) -> JaxNavRow:
+    """Ours and (when args.jaxnav_ok) JaxNav at the same agents, rays and E, sampled in turn."""
+    cfg = bench_config(Fidelity(n_laser, args.substeps), matched_obs=args.matched_obs)
+    runs = [jax_run(cfg, n_envs, args.steps)]
+    if args.jaxnav_ok:
+        runs.append(jaxnav_run(n_laser, map_name, n_envs, args.steps, cfg))
+    ours, *theirs = [vehicle_rates(cfg.n_vehicles, t, n_envs, args.steps)[0]
+                     for t in interleaved_median_seconds(runs, args.repeats)]
+    jaxnav = theirs[0] if theirs else None
+    return JaxNavRow(map_name, n_laser, args.substeps, n_envs, args.steps, ours, jaxnav,
+                     None if jaxnav is None else ours / jaxnav,
+                     env_sharding(n_envs).mesh.size)
+
+
 class Row(NamedTuple):
     """One fidelity and E; us_per_transition is microseconds per environment step."""
 
@@ -156,11 +286,7 @@ def throughput_row(fidelity: Fidelity, n_envs: int, args) -> Row:
     """Ours, --before's copy and VMAS sampled in turn (so the ratios share the machine's
     drift); the NumPy loop, far slower, after them."""
     cfg = bench_config(fidelity, matched_obs=args.matched_obs)
-    n = cfg.n_vehicles
-
-    def rates(seconds, envs, steps):
-        return n * envs * steps / seconds, 1e6 * seconds / (envs * steps)
-
+    rates = functools.partial(vehicle_rates, cfg.n_vehicles)
     devices = env_sharding(n_envs).mesh.size
     runs = {"jax": jax_run(cfg, n_envs, args.steps)}
     if devices > 1:
@@ -311,31 +437,49 @@ def target_check(rows: list[Row]) -> dict:
             "speedup_met": None if speedup is None else speedup >= TARGET_SPEEDUP}
 
 
+def run_meta(args) -> dict:
+    """What a report records of the run: the machine, its load and the commit, read at the start
+    (others may commit while it runs); the load at the end is added after."""
+    return {"jax": jax.__version__, "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
+            "machine": platform.processor() or platform.machine(),
+            "load_average_at_start": os.getloadavg(), "n_vehicles": N_VEHICLES,
+            "commit": git_commit(), "args": vars(args)}
+
+
 def run(args) -> dict:
-    """The whole benchmark for parsed arguments; returns what is written as JSON."""
-    load_at_start = os.getloadavg()
+    """The whole benchmark for parsed arguments (the JaxNav case with --jaxnav); returns what
+    is written as JSON."""
+    meta = run_meta(args)
+    results = run_jaxnav(args, meta) if args.jaxnav else run_grid(args, meta)
+    results["meta"]["load_average_at_end"] = os.getloadavg()
+    return results
+
+
+def progress(args, line: str) -> None:
+    """A progress line on stderr unless --quiet."""
+    if not args.quiet:
+        print(f"  measured {line}", file=sys.stderr, flush=True)
+
+
+def run_grid(args, meta: dict) -> dict:
+    """Ours beside the NumPy loop, VMAS and --before's copy at every fidelity and E."""
     vmas_reason = vmas_available() if not args.no_vmas else "disabled by --no-vmas"
     args.vmas = vmas_reason is None
     rows = []
     for fidelity in fidelities(args.lasers, args.substeps):
         for n_envs in args.envs:
             rows.append(throughput_row(fidelity, n_envs, args))
-            if not args.quiet:
-                print(f"  measured {fidelity.label}, E={n_envs}", file=sys.stderr, flush=True)
-    results = {
-        "meta": {"jax": jax.__version__, "backend": jax.default_backend(),
-                 "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
-                 "machine": platform.processor() or platform.machine(),
-                 "load_average_at_start": load_at_start, "n_vehicles": N_VEHICLES,
-                 "commit": git_commit(),
-                 "args": vars(args),
-                 "vmas": vmas_reason or _vmas_version(),
-                 "method": "naive policy -> step -> observe per step; jax: warm calls, median "
-                           "of repeats, the environments split over the jax devices, sampled "
-                           "in turn with the same on one device, --before's and vmas's; numpy: "
-                           "envs one at a time, numpy_envs_timed of E timed and scaled; vmas: "
-                           "navigation scenario on CPU, its 2 sub-steps, "
-                           f"{args.vmas_threads} torch thread(s)"},
+            progress(args, f"{fidelity.label}, E={n_envs}")
+    meta.update(vmas=vmas_reason or _vmas_version(),
+                method="naive policy -> step -> observe per step; jax: warm calls, median "
+                       "of repeats, the environments split over the jax devices, sampled "
+                       "in turn with the same on one device, --before's and vmas's; numpy: "
+                       "envs one at a time, numpy_envs_timed of E timed and scaled; vmas: "
+                       "navigation scenario on CPU, its 2 sub-steps, "
+                       f"{args.vmas_threads} torch thread(s)")
+    return {
+        "meta": meta,
         "throughput": [r._asdict() for r in rows],
         "cost_ratios": cost_ratios(rows),
         "fidelity_cost": [] if args.no_fidelity_cost else episode_costs(
@@ -343,8 +487,33 @@ def run(args) -> dict:
             None if args.no_numpy else args.numpy_episodes),
         "targets": target_check(rows),
     }
-    results["meta"]["load_average_at_end"] = os.getloadavg()
-    return results
+
+
+def run_jaxnav(args, meta: dict) -> dict:
+    """Ours beside JaxNav at every map, beam count and E; ours alone where jaxmarl is missing
+    (the reason printed and recorded)."""
+    reason = jaxnav_available()
+    args.jaxnav_ok = reason is None
+    if reason:
+        print(f"JaxNav skipped: {reason}", file=sys.stderr)
+    rows = []
+    for map_name in args.jaxnav_maps:
+        for n_laser in args.lasers:
+            for n_envs in args.envs:
+                rows.append(jaxnav_row(n_laser, map_name, n_envs, args))
+                progress(args, f"{map_name} map, {n_laser} rays, E={n_envs}")
+    meta.update(jaxnav=reason or _jaxnav_version(),
+                method="jitted, vmapped lax.scan rollouts of step + observe of every agent, "
+                       "warm calls, median of repeats, ours and JaxNav's sampled in turn, "
+                       "both split over the jax devices; ours: naive policy, "
+                       f"{args.substeps} sub-steps; JaxNav: go-to-goal action, step_env (no "
+                       "auto-reset), its defaults but agents, beams and lidar range")
+    return {"meta": meta, "jaxnav": [r._asdict() for r in rows]}
+
+
+def _jaxnav_version() -> str:
+    import jaxmarl
+    return f"jaxmarl {jaxmarl.__version__} JaxNav"
 
 
 def _vmas_version() -> str:
@@ -353,16 +522,35 @@ def _vmas_version() -> str:
     return f"vmas {vmas.__version__}, torch {torch.__version__} on CPU"
 
 
+def load_line(meta: dict) -> str:
+    """The load averages a run recorded, and what they mean."""
+    return ("load average (1, 5, 15 min) at start {}, at end {}: other work on the machine "
+            "slows every column".format(*(tuple(round(x, 2) for x in meta[k]) for k in (
+                "load_average_at_start", "load_average_at_end"))))
+
+
+def jaxnav_table(rows: list[JaxNavRow]) -> str:
+    header = ["map", "rays", "E", "jax devices", "ours veh-steps/s", "jaxnav veh-steps/s",
+              "ours/jaxnav"]
+    return markdown_table(header, [
+        [r.map, str(r.n_laser), str(r.n_envs), str(r.jax_devices),
+         fmt(r.jax_vehicle_steps_per_s), fmt(r.jaxnav_vehicle_steps_per_s),
+         fmt(r.ours_over_jaxnav, ".1f")] for r in rows])
+
+
 def report(results: dict) -> str:
     """The printed tables of a run's results."""
     meta = results["meta"]
-    parts = [f"mfsjax simulator benchmark: {meta['n_vehicles']} vehicles, jax {meta['jax']} on "
-             f"{meta['backend']} ({meta['cpu_count']} CPUs); VMAS: {meta['vmas']}",
+    head = (f"mfsjax simulator benchmark: {meta['n_vehicles']} vehicles, jax {meta['jax']} on "
+            f"{meta['backend']} ({meta['cpu_count']} CPUs)")
+    if "jaxnav" in results:
+        return "\n".join([f"{head}; JaxNav: {meta['jaxnav']}",
+                          f"rollouts of {meta['args']['steps']} steps; {meta['method']}",
+                          load_line(meta), "",
+                          jaxnav_table([JaxNavRow(**r) for r in results["jaxnav"]])])
+    parts = [f"{head}; VMAS: {meta['vmas']}",
              f"rollout of {meta['args']['steps']} steps (numpy {meta['args']['numpy_steps']}, "
-             f"vmas {meta['args']['vmas_steps']}); {meta['method']}",
-             "load average (1, 5, 15 min) at start {}, at end {}: other work on the machine "
-             "slows every column".format(*(tuple(round(x, 2) for x in meta[k]) for k in (
-                 "load_average_at_start", "load_average_at_end"))), "",
+             f"vmas {meta['args']['vmas_steps']}); {meta['method']}", load_line(meta), "",
              throughput_table([Row(**r) for r in results["throughput"]]), "",
              "cost per transition over LF (0 rays, 1 sub-step), in brackets over 0 rays at the "
              "same sub-steps (paper: 128 rays / none = 36)", ratio_table(results["cost_ratios"])]
@@ -386,7 +574,8 @@ def _verdict(met: bool | None) -> str:
     return "not measured" if met is None else "met" if met else "NOT met"
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def make_parser() -> argparse.ArgumentParser:
+    """The command line's options."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true",
                         help="a subset: E in {1, 64}, rays in {0, 128}, short rollouts")
@@ -416,23 +605,47 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--before", default=None,
                         help="an older mfsjax, copied and renamed to this importable package, "
                              "timed in turn with ours")
+    parser.add_argument("--jaxnav", action="store_true",
+                        help="ours beside JaxNav (jaxmarl) instead: default E 1024 4096, rays "
+                             "8 32 128, no NumPy, VMAS or fidelity cost")
+    parser.add_argument("--jaxnav-maps", nargs="+", choices=JAXNAV_MAPS, default=list(JAXNAV_MAPS),
+                        help="JaxNav's maps: empty (border walls only), default (its own)")
     parser.add_argument("--out", type=Path, default=None,
                         help="default benchmarks/results/sim_bench_<case>.json (case_path)")
+    return parser
+
+
+def default_out(args) -> Path:
+    """The case's report path: named for E and each setting given that changes what is timed
+    (read before the defaults fill the rest in)."""
+    envs = args.envs or ((1, 64) if args.quick else JAXNAV_ENV_COUNTS if args.jaxnav
+                         else ENV_COUNTS)
+    shared = ["quick" if args.quick else "", envs_part(envs),
+              "_".join(map(str, args.lasers)) + "rays" if args.lasers else "",
+              f"substeps{args.substeps}" if args.substeps != HF_SUBSTEPS else "",
+              "matched_obs" if args.matched_obs else ""]
+    devices = f"cpu_devices{args.cpu_devices}" if args.cpu_devices != (os.cpu_count() or 1) else ""
+    if args.jaxnav:
+        maps = "_".join(args.jaxnav_maps) + "_map" if args.jaxnav_maps != list(JAXNAV_MAPS) else ""
+        return case_path("sim_bench", ["jaxnav", *shared, maps, devices])
+    return case_path("sim_bench", [
+        *shared, f"vmas_threads{args.vmas_threads}" if args.vmas_threads != 1 else "", devices,
+        "before" if args.before else ""])
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """Parsed options, the unset ones at their defaults (--quick's and --jaxnav's their own)."""
+    parser = make_parser()
     args = parser.parse_args(argv)
     if args.out is None:
-        args.out = case_path("sim_bench", [
-            "quick" if args.quick else "", envs_part(args.envs or (
-                (1, 64) if args.quick else ENV_COUNTS)),
-            "_".join(map(str, args.lasers)) + "rays" if args.lasers else "",
-            f"substeps{args.substeps}" if args.substeps != HF_SUBSTEPS else "",
-            "matched_obs" if args.matched_obs else "",
-            f"vmas_threads{args.vmas_threads}" if args.vmas_threads != 1 else "",
-            f"cpu_devices{args.cpu_devices}" if args.cpu_devices != (os.cpu_count() or 1) else "",
-            "before" if args.before else ""])
-    defaults = (dict(envs=[1, 64], lasers=[0, 128], steps=20, numpy_envs=2, numpy_steps=20,
-                     vmas_steps=3, episodes=5, numpy_episodes=2) if args.quick else
-                dict(envs=list(ENV_COUNTS), lasers=list(LASER_LEVELS), steps=100, numpy_envs=4,
-                     numpy_steps=100, vmas_steps=10, episodes=100, numpy_episodes=100))
+        args.out = default_out(args)
+    defaults = (dict(envs=[1, 64], lasers=[8, 128] if args.jaxnav else [0, 128], steps=20,
+                     numpy_envs=2, numpy_steps=20, vmas_steps=3, episodes=5, numpy_episodes=2)
+                if args.quick else
+                dict(envs=list(JAXNAV_ENV_COUNTS if args.jaxnav else ENV_COUNTS),
+                     lasers=list(JAXNAV_LASER_LEVELS if args.jaxnav else LASER_LEVELS),
+                     steps=100, numpy_envs=4, numpy_steps=100, vmas_steps=10, episodes=100,
+                     numpy_episodes=100))
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -440,6 +653,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                  "numpy_steps", "vmas_steps", "episodes", "numpy_episodes"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
+    if args.jaxnav and min(args.lasers) < 1:
+        parser.error(f"--jaxnav needs a beam: --lasers {args.lasers} must be >= 1")
     return args
 
 
