@@ -220,9 +220,11 @@ def measured_costs(path: Path = MEASURED) -> dict[str, float] | None:
     return {level_name(r["n_laser"], r["substeps"]): r["jax_us_per_transition"] for r in rows}
 
 
-def cost_models(measured) -> tuple[str, ...]:
-    """The cost models that can be computed: measured only with its table."""
-    return tuple(m for m in COST_MODELS if m != "measured" or measured is not None)
+def cost_models(measured, levels=()) -> tuple[str, ...]:
+    """The cost models that can be computed: measured only where its table has every one of
+    `levels` (a run at an untimed level keeps its results, without the measured model)."""
+    covered = measured is not None and all(level in measured for level in levels)
+    return tuple(m for m in COST_MODELS if m != "measured" or covered)
 
 
 def samples_by_level(run: dict, n_laser: int) -> tuple[dict, str]:
@@ -252,7 +254,8 @@ def savings(runs: dict, per_epoch: int, fractions, resamples: int, confidence: f
     if "sac" not in runs:
         return {}
     stored = lambda run: np.outer(run["epochs"], np.ones(np.shape(run["scores"])[1])) * per_epoch
-    models = cost_models(measured)
+    models = cost_models(measured, {level for run in runs.values()
+                                    for level in samples_by_level(run, n_laser)[0]})
     counted = {m: {**run, "stored_by_seed": stored(run),
                    **{f"cost={model}": cost_by_epoch(run, n_laser, model, measured)
                       for model in models}}

@@ -9,6 +9,7 @@ import pytest
 from hydra import compose, initialize
 
 from experiments.conf import FIDELITY_PRESETS, register, train_config
+from experiments.data_cost import cost_models
 from mfsjax import fidelity, sim
 from mfsjax.env import NavigationEnv
 from mfsjax.fidelity import Level, level_costs, level_index, paper_seconds, parse_schedule
@@ -98,6 +99,9 @@ def test_cost_models_by_hand():
         {"0x1": 0.04, "8x10": 0.2, "32x10": 0.4, "128x10": 1.0})
     with pytest.raises(ConfigError, match=r"none for \['32x10'\]"):
         level_costs("measured", names, "128x10", {"0x1": 1, "8x10": 1, "128x10": 1})
+    # a level the measured table lacks drops that model from a run's savings, not its results
+    assert cost_models(measured, ["24x10", "128x10"]) == ("paper", "samples")
+    assert cost_models(measured, names) == ("paper", "measured", "samples")
     with pytest.raises(ConfigError, match="cost='cheap' is invalid"):
         level_costs("cheap", names, "128x10")
     # 1000 LF search steps, 500 at 8 rays and 200 at 128: 1000 * 0.17 / 6.11 + 500 * 0.87 /
