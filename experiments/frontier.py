@@ -128,6 +128,8 @@ def analyse(paths, reference: Path = REFERENCE, measured_path: Path = MEASURED,
     """Every point's reach and comparisons, the tuned SAC, and the goal's verdict."""
     measured = measured_costs(measured_path)
     pts = points(paths)
+    if "measured" not in cost_models(measured, {lv for p in pts for lv in p["samples_by_level"]}):
+        measured = None  # a run at a level the table lacks: every point without that model
     ref = next(p for p in pts if p["run"] == Path(reference).stem and single_fidelity_sac(p))
     threshold = float(ref["scores"][-1].mean())
     for p in pts:
@@ -204,36 +206,50 @@ def table(analysis: dict) -> str:
 
 def plot(analysis: dict, out: Path) -> None:
     """Final score (mean +- std over seeds) against paper cost to the threshold, and against
-    wall-clock seconds to it; runs that never reach it are drawn hollow at their total."""
+    wall-clock seconds to it; runs that never reach it are drawn hollow at their total, and a
+    run far below the others at the axis' foot, its score in its label."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(13, 5), layout="constrained")
+    reaches = [p["reach"] for p in analysis["points"]]
+    near = [r for r in reaches if r["final_score"] >= 0.75 * analysis["threshold"]]
+    floor = min(r["final_score"] - r["final_score_std"] for r in near) - 10
     for ax, key, label in ((axes[0], "paper", "data cost to the threshold, cost=paper "
                                              "(HF-sample equivalents)"),
                            (axes[1], "wall", "wall-clock seconds to the threshold "
                                              "(simulation + learning)")):
-        for i, p in enumerate(analysis["points"]):
-            r = p["reach"]
-            x = r["cost"]["paper"] if key == "paper" else r["wall_s"]
-            reached = x is not None
-            if not reached:
-                x = r["total_cost"]["paper"] if key == "paper" else r["wall_s_total"]
+        xs = [_plot_x(r, key) for r in reaches]
+        rank = np.argsort(np.argsort([x for x, _ in xs]))
+        for p, r, (x, reached), k in zip(analysis["points"], reaches, xs, rank):
             single = p["method"] == "sac" and not p["fidelity"]
             marker = "s" if single else ("D" if p["method"] != "sac" else "o")
-            ax.errorbar(x, r["final_score"], yerr=r["final_score_std"], fmt=marker,
-                        mfc=None if reached else "none", capsize=3,
-                        color="black" if single else None, label=None)
-            ax.annotate(f"{p['method']} u{p['updates']} {p['schedule']}", (x, r["final_score"]),
-                        textcoords="offset points", xytext=(5, (4, -10, 14)[i % 3]),
-                        fontsize=7)  # labels of nearby points staggered
+            name = f"{p['method']} u{p['updates']} {p['schedule']}"
+            y, yerr = r["final_score"], r["final_score_std"]
+            offset = (4, -10, 14, -20)[k % 4]  # neighbours' labels staggered
+            if y < floor:  # off the scale: an arrow at the foot, its score written out
+                name += f" (final {y:.0f} +- {yerr:.0f}, off the scale)"
+                y, yerr, marker, offset = floor + 4, None, "v", 4
+            ax.errorbar(x, y, yerr=yerr, fmt=marker, mfc=None if reached else "none",
+                        capsize=3, color="black" if single else None)
+            ax.annotate(name, (x, y), textcoords="offset points", fontsize=7, xytext=(5, offset))
         ax.axhline(analysis["threshold"], color="grey", ls="--", lw=0.8)
-        ax.set(xlabel=label, ylabel="final HF score (mean +- std over seeds)")
+        ax.set(xlabel=label, ylabel="final HF score (mean +- std over seeds)", ylim=(floor, None))
         ax.set_xscale("log")
         ax.grid(alpha=0.3, which="both")
-    axes[0].set_title(f"threshold {analysis['threshold']:.1f} (the 20-update SAC's final mean); "
-                      "squares: single-fidelity SAC, hollow: never reached", fontsize=9)
+    fig.suptitle(f"threshold {analysis['threshold']:.1f} (dashed; the 20-update SAC's final "
+                 "mean); squares: single-fidelity SAC, diamonds: MFS, hollow: never reached",
+                 fontsize=9)
     fig.savefig(out, dpi=120)
+
+
+def _plot_x(reach: dict, key: str) -> tuple[float, bool]:
+    """A point's x in a panel (paper cost or wall seconds to the threshold; its total where it
+    never got there) and whether it got there."""
+    x = reach["cost"]["paper"] if key == "paper" else reach["wall_s"]
+    if x is not None:
+        return x, True
+    return (reach["total_cost"]["paper"] if key == "paper" else reach["wall_s_total"]), False
 
 
 def page(analysis: dict, command: str) -> str:

@@ -82,3 +82,16 @@ def test_describe_schedules():
     assert frontier.describe([[32, 10, 1.0]], "128x10") == "32"
     assert frontier.describe([[0, 1, 0.25], [8, 10, 0.5], [128, 10, 1.0]], "128x10") == (
         "LF>8>128 @0.25,0.5")
+
+
+def test_a_level_the_measured_table_lacks_leaves_that_model_out(tmp_path):
+    paths = [tmp_path / "sac.json", tmp_path / "r8_r128.json"]
+    for path, run in zip(paths, (SAC20, SCHEDULE)):
+        path.write_text(json.dumps(run))
+    measured = tmp_path / "cost.json"  # no 8-ray row
+    measured.write_text(json.dumps({"cost": [
+        {"n_laser": r, "substeps": s, "jax_us_per_transition": us}
+        for r, s, us in ((0, 1, 1.0), (128, 10, 8.0))]}))
+    result = frontier.analyse(paths, paths[0], measured, resamples=50, draws=50)
+    assert all(set(p["reach"]["cost"]) == {"paper", "samples"} for p in result["points"])
+    assert "measured" not in frontier.table(result)
