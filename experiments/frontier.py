@@ -128,7 +128,9 @@ def analyse(paths, reference: Path = REFERENCE, measured_path: Path = MEASURED,
     """Every point's reach and comparisons, the tuned SAC, and the goal's verdict."""
     measured = measured_costs(measured_path)
     pts = points(paths)
-    if "measured" not in cost_models(measured, {lv for p in pts for lv in p["samples_by_level"]}):
+    levels = {lv for p in pts for lv in p["samples_by_level"]}
+    untimed = sorted(levels - set(measured or {}))
+    if "measured" not in cost_models(measured, levels):
         measured = None  # a run at a level the table lacks: every point without that model
     ref = next(p for p in pts if p["run"] == Path(reference).stem and single_fidelity_sac(p))
     threshold = float(ref["scores"][-1].mean())
@@ -140,7 +142,8 @@ def analyse(paths, reference: Path = REFERENCE, measured_path: Path = MEASURED,
         p["vs_sac20"] = compare(p, ref, threshold, measured, resamples, draws)
         p["vs_tuned"] = compare(p, tuned, threshold, measured, resamples, draws)
     return {"threshold": threshold, "reference": _name(ref), "tuned": _name(tuned),
-            "measured_us_per_transition": measured, "paper_model": PAPER_MODEL_NOTE,
+            "measured_us_per_transition": measured, "measured_untimed": untimed,
+            "paper_model": PAPER_MODEL_NOTE,
             "points": [_record(p) for p in pts], "goal": verdict(pts, ref, tuned)}
 
 
@@ -275,8 +278,10 @@ def page(analysis: dict, command: str) -> str:
         f"- cost=paper: {analysis['paper_model']}. A search's LF steps cost the 0-ray figure.",
         "- cost=measured: our simulator's microseconds per transition at each level "
         "(docs/results/fidelity_cost.json, `experiment=fidelity_cost experiment.train=false`); "
-        + ", ".join(f"{name} {us:.1f} us" for name, us in
-                    (analysis["measured_us_per_transition"] or {}).items()) + ".",
+        + (", ".join(f"{name} {us:.1f} us" for name, us in
+                     analysis["measured_us_per_transition"].items()) + "."
+           if analysis["measured_us_per_transition"] else
+           "left out: the table has no row for " + ", ".join(analysis["measured_untimed"]) + "."),
         "- cost=samples: every simulated transition counts one, LF search steps included.",
         *(f"- {p['name']}: its file keeps no LF steps by epoch, so its costs leave its searches "
           "out (at the paper's 36x, an MFS run's LF steps cost about 0.1% of its HF ones)."

@@ -95,3 +95,6 @@ def test_a_level_the_measured_table_lacks_leaves_that_model_out(tmp_path):
     result = frontier.analyse(paths, paths[0], measured, resamples=50, draws=50)
     assert all(set(p["reach"]["cost"]) == {"paper", "samples"} for p in result["points"])
     assert "measured" not in frontier.table(result)
+    assert "cost=measured: our simulator's microseconds per transition at each level" in (
+        page := frontier.page(result, "cmd"))
+    assert "left out: the table has no row for 8x10." in page
