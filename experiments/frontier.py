@@ -214,7 +214,8 @@ def plot(analysis: dict, out: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5), layout="constrained")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5))
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.1, top=0.93, wspace=0.15)
     reaches = [p["reach"] for p in analysis["points"]]
     near = [r for r in reaches if r["final_score"] >= 0.75 * analysis["threshold"]]
     floor = min(r["final_score"] - r["final_score_std"] for r in near) - 10
@@ -222,28 +223,52 @@ def plot(analysis: dict, out: Path) -> None:
                                              "(HF-sample equivalents)"),
                            (axes[1], "wall", "wall-clock seconds to the threshold "
                                              "(simulation + learning)")):
-        xs = [_plot_x(r, key) for r in reaches]
-        rank = np.argsort(np.argsort([x for x, _ in xs]))
-        for p, r, (x, reached), k in zip(analysis["points"], reaches, xs, rank):
+        ax.set_xscale("log")
+        labels = []
+        for p, r in zip(analysis["points"], reaches):
+            x, reached = _plot_x(r, key)
             single = p["method"] == "sac" and not p["fidelity"]
             marker = "s" if single else ("D" if p["method"] != "sac" else "o")
             name = f"{p['method']} u{p['updates']} {p['schedule']}"
             y, yerr = r["final_score"], r["final_score_std"]
-            offset = (4, -10, 14, -20)[k % 4]  # neighbours' labels staggered
             if y < floor:  # off the scale: an arrow at the foot, its score written out
                 name += f" (final {y:.0f} +- {yerr:.0f}, off the scale)"
-                y, yerr, marker, offset = floor + 4, None, "v", 4
+                y, yerr, marker = floor + 4, None, "v"
             ax.errorbar(x, y, yerr=yerr, fmt=marker, mfc=None if reached else "none",
                         capsize=3, color="black" if single else None)
-            ax.annotate(name, (x, y), textcoords="offset points", fontsize=7, xytext=(5, offset))
+            labels.append((x, y, name))
         ax.axhline(analysis["threshold"], color="grey", ls="--", lw=0.8)
         ax.set(xlabel=label, ylabel="final HF score (mean +- std over seeds)", ylim=(floor, None))
-        ax.set_xscale("log")
         ax.grid(alpha=0.3, which="both")
+        ax.autoscale_view()
+        ax.set_xlim(ax.get_xlim()[0], ax.get_xlim()[1] * 2)  # room for the rightmost labels
+        _place_labels(ax, labels)
     fig.suptitle(f"threshold {analysis['threshold']:.1f} (dashed; the 20-update SAC's final "
                  "mean); squares: single-fidelity SAC, diamonds: MFS, hollow: never reached",
                  fontsize=9)
     fig.savefig(out, dpi=120)
+
+
+def _place_labels(ax, labels, fontsize: int = 7) -> None:
+    """Each (x, y, text) written right of its point (shifted left where the axes end), moved
+    up or down a line at a time until it overlaps no label placed before it (left to right);
+    a moved label gets a leader."""
+    to_points = 72 / ax.figure.dpi
+    right_edge = ax.transAxes.transform((1, 0))[0] * to_points
+    placed = []  # (left, bottom, right, top) in points
+    for x, y, text in sorted(labels, key=lambda label: label[0]):
+        px, py = ax.transData.transform((x, y)) * to_points
+        width, height = 0.58 * fontsize * len(text), fontsize + 2
+        dx = min(5, right_edge - 2 - width - px)  # shifted left as far as the axes end needs
+        for dy in (0, *(sign * step * height for step in range(1, 8) for sign in (1, -1))):
+            box = (px + dx, py + dy - height / 2, px + dx + width, py + dy + height / 2)
+            if not any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3]
+                       for b in placed):
+                break
+        placed.append(box)
+        ax.annotate(text, (x, y), textcoords="offset points", xytext=(dx, dy - height / 2 + 1),
+                    fontsize=fontsize, arrowprops=dict(arrowstyle="-", lw=0.4, color="grey")
+                    if dy or dx < 5 else None)
 
 
 def _plot_x(reach: dict, key: str) -> tuple[float, bool]:
