@@ -8,6 +8,7 @@ yet, so a signal raises `Stopped` at once; a second signal ends the process at o
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -53,6 +54,23 @@ class StopSignals:
             print(f"stopped by a second {name} at cycle {self.cycle}, without a checkpoint",
                   file=sys.stderr, flush=True)
             os._exit(128 + signum)
+        if not self.armed and _in_gc_callback(frame):
+            # raised here, Stopped would be printed and dropped: the signal is sent again a
+            # moment later, until it lands after the collector's callback has returned
+            resend = threading.Timer(0.05, os.kill, (os.getpid(), signum))
+            resend.daemon = True
+            resend.start()
+            return
         self.requested = signum
         if not self.armed:
             raise Stopped(signum, self.cycle)
+
+
+def _in_gc_callback(frame) -> bool:
+    """Whether `frame` runs inside a garbage-collector callback (JAX registers one)."""
+    codes = {getattr(callback, "__code__", None) for callback in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in codes:
+            return True
+        frame = frame.f_back
+    return False

@@ -2,6 +2,7 @@
 a killed run's lock, a changed configuration, signals."""
 
 import errno
+import gc
 import json
 import os
 import shutil
@@ -279,3 +280,24 @@ def test_sigint_while_compiling_is_one_line(tmp_path):
     assert stopped.stderr.strip().splitlines()[-1] == (
         "stopped by SIGINT at cycle 0; resume with resume=true")
     assert _epochs(tmp_path) == 0
+
+
+def test_a_signal_inside_a_gc_callback_stops_after_it():
+    """Raised inside the collector's callback, Stopped would be printed and dropped: the
+    handler defers it to the first bytecode after the callback."""
+    fired = []
+
+    def callback(phase, info):
+        if phase == "start" and not fired:
+            fired.append(phase)
+            signals._handle(signal.SIGINT, sys._getframe())
+
+    with StopSignals() as signals:
+        gc.callbacks.append(callback)
+        try:
+            with pytest.raises(Stopped, match="SIGINT at cycle 0"):
+                gc.collect()
+                time.sleep(5)
+        finally:
+            gc.callbacks.remove(callback)
+    assert fired and signals.requested == signal.SIGINT
