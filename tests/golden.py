@@ -12,8 +12,8 @@ import hashlib
 import json
 
 PINNED = {
-    "sac": "d64b2cd18bea49a05473999266ed41d0c81b0df509226a7712f7b72fccbacfb7",
-    "mfs": "9c900edb375d1b4374d1e917e4ae2833cd49f88892d58973970cec4bd6bf0781",
+    "sac": "8c22503d065f6dfdf98e30183840bcfcbebb25661ee147ace89c3f96695841b9",
+    "mfs": "e54b2fa341eed8fb3d5e0acd3f320f11d6019f03af47cdea38c0cd912e10a75a",
 }
 KEYS = ("scores", "hf_samples", "lf_samples", "puzzles_found")  # per epoch, seeds' means
 
