@@ -2,13 +2,13 @@
 a killed run's lock, a changed configuration, signals."""
 
 import errno
-import gc
 import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -284,20 +284,25 @@ def test_sigint_while_compiling_is_one_line(tmp_path):
 
 def test_a_signal_inside_a_gc_callback_stops_after_it():
     """Raised inside the collector's callback, Stopped would be printed and dropped: the
-    handler defers it to the first bytecode after the callback."""
-    fired = []
-
-    def callback(phase, info):
-        if phase == "start" and not fired:
-            fired.append(phase)
-            signals._handle(signal.SIGINT, sys._getframe())
-
-    with StopSignals() as signals:
-        gc.callbacks.append(callback)
-        try:
-            with pytest.raises(Stopped, match="SIGINT at cycle 0"):
+    handler defers it to the first bytecode after the callback. In a process of its own, whose
+    main thread the handlers need (pytest-xdist runs tests elsewhere)."""
+    script = textwrap.dedent("""
+        import gc, signal, sys, time
+        from mfsjax.stopping import Stopped, StopSignals
+        fired = []
+        def callback(phase, info):
+            if phase == "start" and not fired:
+                fired.append(phase)
+                signals._handle(signal.SIGINT, sys._getframe())
+        with StopSignals() as signals:
+            gc.callbacks.append(callback)
+            try:
                 gc.collect()
                 time.sleep(5)
-        finally:
-            gc.callbacks.remove(callback)
-    assert fired and signals.requested == signal.SIGINT
+            except Stopped as stop:
+                print(stop)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert done.stdout.strip() == "stopped by SIGINT at cycle 0; resume with resume=true"
+    assert "Exception ignored" not in done.stderr, done.stderr
