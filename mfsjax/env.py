@@ -89,16 +89,18 @@ class NavigationEnv:
 
 def respawn_many(keys, state: SimState, crashed, arrived, cfg: SimConfig) -> SimState:
     """New targets for arrived vehicles, new free poses for crashed ones, in E environments
-    (keys (E,), crashed and arrived (E, n)); all active again."""
+    (keys (E,), crashed and arrived (E, n)), by the scene's spawn rules on each environment's
+    own map (a user's obstacle set, map_id -1, spawns as map 0); all active again."""
     k_target, k_position, k_heading = jnp.moveaxis(
         jax.vmap(lambda key: jax.random.split(key, 3))(keys), 1, 0)
     gap = sim.scenes.spawn_gap(cfg)
     position = state.pose[..., :2]
+    map_id = None if state.obstacles is None else jnp.maximum(state.obstacles.map_id, 0)
     target = sim.place_points_many(k_target, state.target, ~arrived, gap, cfg, anchor=position,
-                                   anchor_dist=cfg.min_target_distance)
+                                   anchor_dist=cfg.min_target_distance, map_id=map_id)
     position = sim.place_points_many(k_position, position, ~crashed, gap, cfg, anchor=target,
-                                     anchor_dist=cfg.min_target_distance)
+                                     anchor_dist=cfg.min_target_distance, map_id=map_id)
     heading = jax.vmap(lambda key: sim.scenes.random_heading(key, cfg.n_vehicles))(k_heading)
     heading = jnp.where(crashed, heading, state.pose[..., 2])
     pose = jnp.concatenate([position, heading[..., None]], axis=-1)
-    return SimState(pose=pose, target=target, active=jnp.ones_like(state.active))
+    return state.replace(pose=pose, target=target, active=jnp.ones_like(state.active))

@@ -44,7 +44,8 @@ class Solver:
         self._pool = None
 
     def solve(self, puzzles) -> list:
-        tasks = [(p.pose, p.target, p.others if self.frozen else None) for p in puzzles]
+        tasks = [(p.pose, p.target, p.others if self.frozen else None, p.walls)
+                 for p in puzzles]
         if self.workers < 2 or len(tasks) < self.parallel_min:
             return _solve_batch((tasks, self.lf, self.search))
         if self._pool is None:

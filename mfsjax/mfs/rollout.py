@@ -65,7 +65,7 @@ def init_state(spec: RolloutSpec, carry: TrainCarry) -> MFSState:
     no_plan_step = jnp.zeros((E, n), jnp.int32), jnp.zeros((E, n), bool)
     puzzle = PuzzleFlags(found=jnp.zeros(E, bool), component=jnp.full((E, n), -1, jnp.int32),
                          t_start=none, t=none, pose=jnp.zeros((E, n, 3)),
-                         target=jnp.zeros((E, n, 2)))
+                         target=jnp.zeros((E, n, 2)), obstacles=env_state.sim.obstacles)
     return MFSState(
         episodes=episodes, history=init_history(env_state.sim, spec.mfs_cfg.t_h),
         plans=init_plans(n, spec.mfs_cfg.plan_horizon(T), (E,)),
@@ -101,7 +101,8 @@ def resolve(spec: RolloutSpec, carry: TrainCarry, decisions: Decisions) -> Train
     if cfg.keep_crash_transitions:
         carry = carry.replace(buffer=_keep_dropped(carry.buffer, state, rewind, cfg.t_h))
     start = EnvState(sim=sim.SimState(pose=puzzle.pose, target=puzzle.target,
-                                      active=jnp.ones((E, n), bool)), t=puzzle.t_start)
+                                      active=jnp.ones((E, n), bool), obstacles=puzzle.obstacles),
+                     t=puzzle.t_start)
     carry = carry.replace(
         env_state=_pick(rewind, start, carry.env_state),
         obs=_pick(rewind, state.episodes.obs[row, puzzle.t_start, jnp.arange(E)], carry.obs))

@@ -10,7 +10,7 @@ records on the host.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +49,7 @@ class PuzzleFlags(NamedTuple):
     t: jax.Array  # (...,) int32 episode step of the state the crashing step started from
     pose: jax.Array  # (..., n, 3) every vehicle's pose at t_start
     target: jax.Array  # (..., n, 2) every vehicle's target at t_start
+    obstacles: Any = None  # the scene's Obstacles at t_start (None in the open arena)
 
 
 class Puzzle(NamedTuple):
@@ -61,6 +62,7 @@ class Puzzle(NamedTuple):
     pose: np.ndarray  # (len(dep), 3) at t_start
     target: np.ndarray  # (len(dep), 2) at t_start
     others: np.ndarray  # (n - len(dep), 2) the other vehicles' positions at t_start
+    walls: tuple | None = None  # the scene's obstacles: segments (M, 4), discs (K, 3); or None
 
 
 def init_history(state: SimState, t_h: int = T_H) -> History:
@@ -117,9 +119,13 @@ def detect(history: History, crashed, crash_pose, cfg: SimConfig, floor=0) -> Pu
         link = link | jnp.any(link[..., :, :, None] & link[..., None, :, :], axis=-2)
     component = jnp.where(crashed, jnp.argmax(link, axis=-1), -1).astype(jnp.int32)
     t_start = jnp.maximum(history.t - history.t_h, jnp.maximum(floor, 0)).astype(jnp.int32)
+    obstacles = history.states.obstacles
+    if obstacles is not None:
+        obstacles = jax.tree.map(lambda x: _slot(history, x, t_start), obstacles)
     return PuzzleFlags(found=jnp.any(crashed, axis=-1), component=component, t_start=t_start,
                        t=history.t, pose=_slot(history, history.states.pose, t_start),
-                       target=_slot(history, history.states.target, t_start))
+                       target=_slot(history, history.states.target, t_start),
+                       obstacles=obstacles)
 
 
 def extract_puzzles(flags: PuzzleFlags) -> list[Puzzle]:
@@ -146,11 +152,24 @@ def extract_puzzles(flags: PuzzleFlags) -> list[Puzzle]:
     envs = flags.found.shape[-1] if flags.found.ndim else 1
     vehicles, dep_pose, dep_target = np.nonzero(dep)[1], pose[dep], target[dep]
     others = pose[~dep][:, :2]
+    walls = _walls(flags.obstacles, where)
     return [Puzzle(env=env, t_start=t_start, t=t, dep=tuple(vehicles[a:b].tolist()),
-                   pose=dep_pose[a:b], target=dep_target[a:b], others=others[c:d])
-            for env, t_start, t, (a, b), (c, d) in zip(
+                   pose=dep_pose[a:b], target=dep_target[a:b], others=others[c:d], walls=w)
+            for env, t_start, t, (a, b), (c, d), w in zip(
                 (where % envs).tolist(), flags.t_start.reshape(-1)[where].tolist(),
-                flags.t.reshape(-1)[where].tolist(), mine, theirs)]
+                flags.t.reshape(-1)[where].tolist(), mine, theirs, walls)]
+
+
+def _walls(obstacles, where: np.ndarray) -> list:
+    """Per puzzle (flat flag index `where`), its scene's (segments, discs) without padding."""
+    if obstacles is None:
+        return [None] * len(where)
+    flat = lambda x, *shape: np.asarray(x).reshape((-1,) + shape)[where]
+    segments, discs = flat(obstacles.segments, *obstacles.segments.shape[-2:]), flat(
+        obstacles.discs, *obstacles.discs.shape[-2:])
+    segment_mask = flat(obstacles.segment_mask, obstacles.segment_mask.shape[-1])
+    disc_mask = flat(obstacles.disc_mask, obstacles.disc_mask.shape[-1])
+    return [(s[m], d[k]) for s, m, d, k in zip(segments, segment_mask, discs, disc_mask)]
 
 
 def _bounds(sizes: np.ndarray) -> list[tuple[int, int]]:

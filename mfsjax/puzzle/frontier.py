@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 
+import jax
 import numpy as np
 
 from mfsjax.puzzle.actions import ACTIONS, INVERSE, combined_order, queues_in_frame
@@ -31,6 +32,7 @@ from mfsjax.puzzle.lf import arc_table
 from mfsjax.puzzle.visited import state_keys
 from mfsjax.sim import dynamics
 from mfsjax.sim.config import SimConfig
+from mfsjax.sim.obstacles import Obstacles, touches
 
 FAR = 1e9  # where padded obstacles stand: never within reach of a trajectory
 RUNNING, SOLVED, FAILED = 0, 1, 2
@@ -154,6 +156,8 @@ class _Setup:
             owner_o, slot_o, _ = _segments(fixed_sizes)
             self.obstacles[owner_o, slot_o] = np.concatenate([p[2] for p in puzzles])
 
+        self.walls = _pad_walls([p[3] for p in puzzles])  # the scenes' static obstacles
+        self.wall_clearance = cfg.vehicle_radius + search.margin
         self.columns = np.arange(length)
         self.no_column = np.array(-1)
         self.inverse = np.asarray(INVERSE)
@@ -168,6 +172,25 @@ class _Setup:
         self.beyond = self.columns >= self.counts[:, None]  # (width + 1, L): past the last action
         self.pair_valid = np.arange(self.first.shape[1]) < self.pair_counts[:, None]
         self.slot_valid = np.arange(width) < np.arange(width + 1)[:, None]
+
+
+def _pad_walls(walls: list):
+    """The puzzles' scene obstacles (NumPy `Obstacles` or None each) padded to one shape
+    (B, M, ...) with masked rows; None when no puzzle has any."""
+    if all(w is None for w in walls):
+        return None
+    b = len(walls)
+    m = max(w.segments.shape[0] for w in walls if w is not None)
+    k = max(w.discs.shape[0] for w in walls if w is not None)
+    out = Obstacles(segments=np.zeros((b, m, 4)), segment_mask=np.zeros((b, m), bool),
+                    discs=np.ones((b, k, 3)), disc_mask=np.zeros((b, k), bool),
+                    map_id=np.zeros(b, np.int32))
+    for b, w in enumerate(walls):
+        if w is not None:
+            ms, ks = w.segments.shape[0], w.discs.shape[0]
+            out.segments[b, :ms], out.segment_mask[b, :ms] = w.segments, w.segment_mask
+            out.discs[b, :ks], out.disc_mask[b, :ks] = w.discs, w.disc_mask
+    return out
 
 
 class _Searches:
@@ -332,6 +355,10 @@ def _solo_crashes(setup: _Setup, start, owner, x, y, presence):
     if setup.cfg.walls:
         limit = setup.limit
         wall = np.any(presence & ((np.abs(x) > limit) | (np.abs(y) > limit)), axis=0)
+    if setup.walls is not None:  # the scene's own obstacles, per vehicle: (1, V, ...)
+        scene = jax.tree.map(lambda a: a[owner][None], setup.walls)
+        hit = np.any(presence & touches(x, y, setup.wall_clearance, scene, np), axis=0)
+        wall = hit if wall is None else wall | hit
     if setup.obstacles.shape[1]:
         fixed = setup.obstacles[owner]  # (V, M, 2)
         gap = ((fixed - start[:, None, :2]) ** 2).sum(-1)

@@ -17,11 +17,13 @@ from __future__ import annotations
 import functools
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from mfsjax.puzzle.actions import ACTIONS, preference_queues
 from mfsjax.sim import dynamics
 from mfsjax.sim.config import SimConfig
+from mfsjax.sim.obstacles import touches
 
 
 class Expansion(NamedTuple):
@@ -51,30 +53,35 @@ def arc_table(cfg: SimConfig, t_multi: int):
 
 
 def expand(pose, target, vehicles, queue, cfg: SimConfig, t_multi: int,
-           margin: float = 0.0, obstacles=None) -> Expansion:
+           margin: float = 0.0, obstacles=None, walls=None) -> Expansion:
     """Simulate every queued action of each vehicle in `vehicles` from `pose` (n, 3).
 
     queue: (k, A) rows of ACTIONS per vehicle. All t_multi * cfg.substeps sub-steps of all
     actions are one vectorised evaluation of `arc_table` rotated into each vehicle's frame.
     margin (metres) makes the search cautious: a crash counts from 2 r + margin, an arrival
     only within reach_radius - margin, a wall margin early, so a plan survives replay in
-    float32; margin=0 is the simulator. obstacles (m, 2): fixed discs of radius r.
+    float32; margin=0 is the simulator. obstacles (m, 2): fixed discs of radius r; walls: the
+    scene's static obstacles (a NumPy `Obstacles`), or None.
     """
-    return expand_many([(pose, target, vehicles, queue, obstacles)], cfg, t_multi, margin)[0]
+    return expand_many([(pose, target, vehicles, queue, obstacles, walls)], cfg, t_multi,
+                       margin)[0]
 
 
 def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0,
                 n_actions: int = 6) -> list:
-    """`expand` of many nodes, (pose, target, vehicles, queue[, obstacles]) each, possibly of
-    different puzzles; a queue None stands for the vehicles' preference queues of n_actions
-    actions, obstacles None for none. The nodes with the same numbers of vehicles and
-    obstacles are evaluated as one batch, element by element the same arithmetic as one node
-    alone."""
+    """`expand` of many nodes, (pose, target, vehicles, queue[, obstacles[, walls]]) each,
+    possibly of different puzzles; a queue None stands for the vehicles' preference queues of
+    n_actions actions, obstacles None for none, walls (a NumPy `Obstacles` of the scene) None
+    for none. The nodes with the same numbers of vehicles, obstacles and walls are evaluated
+    as one batch, element by element the same arithmetic as one node alone."""
     expansions = [None] * len(requests)
-    groups: dict[tuple[int, int], list[int]] = {}
+    groups: dict[tuple, list[int]] = {}
     obstacles = [_obstacles(request) for request in requests]
+    walls = [request[5] if len(request) > 5 else None for request in requests]
     for index, request in enumerate(requests):
-        groups.setdefault((len(request[2]), len(obstacles[index])), []).append(index)
+        shape = None if walls[index] is None else (walls[index].segments.shape,
+                                                   walls[index].discs.shape)
+        groups.setdefault((len(request[2]), len(obstacles[index]), shape), []).append(index)
     for indices in groups.values():
         vehicles = [np.asarray(requests[i][2]) for i in indices]
         start = np.stack([np.asarray(requests[i][0], dtype=np.float64)[v]
@@ -87,8 +94,10 @@ def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0,
         queue = np.stack([preferred[b] if q is None else np.asarray(q)
                           for b, q in enumerate(given)])  # (B, k, A)
         fixed = np.stack([obstacles[i] for i in indices])  # (B, m, 2)
-        pose, arrived, wall, pair_crash = _expand_batch(start, aim, queue, fixed, cfg, t_multi,
-                                                        margin)
+        scene = (None if walls[indices[0]] is None else
+                 jax.tree.map(lambda *a: np.stack(a), *(walls[i] for i in indices)))
+        pose, arrived, wall, pair_crash = _expand_batch(start, aim, queue, fixed, scene, cfg,
+                                                        t_multi, margin)
         for b, i in enumerate(indices):
             expansions[i] = Expansion(vehicles=vehicles[b], queue=queue[b], pose=pose[b],
                                       arrived=arrived[b], wall=wall[b], pair_crash=pair_crash[b])
@@ -100,10 +109,11 @@ def _obstacles(request) -> np.ndarray:
     return np.zeros((0, 2)) if fixed is None else np.asarray(fixed, dtype=np.float64)[:, :2]
 
 
-def _expand_batch(start, aim, queue, obstacles, cfg: SimConfig, t_multi: int, margin: float):
-    """start (B, k, 3), aim (B, k, 2), queue (B, k, A), obstacles (B, m, 2) -> end poses
-    (B, k, A, 3), arrived (B, k, A), and per node the wall (k, A) and pair-crash lists of
-    Expansion."""
+def _expand_batch(start, aim, queue, obstacles, walls, cfg: SimConfig, t_multi: int,
+                  margin: float):
+    """start (B, k, 3), aim (B, k, 2), queue (B, k, A), obstacles (B, m, 2), walls (B, ...)
+    or None -> end poses (B, k, A, 3), arrived (B, k, A), and per node the wall (k, A) and
+    pair-crash lists of Expansion."""
     forward, left, turn = (table[queue] for table in arc_table(cfg, t_multi))  # (B, k, A, S)
     start, aim = start[:, :, None, None, :], aim[:, :, None, None, :]
     c, s = np.cos(start[..., 2]), np.sin(start[..., 2])
@@ -124,6 +134,10 @@ def _expand_batch(start, aim, queue, obstacles, cfg: SimConfig, t_multi: int, ma
         near = ((x[..., None] - fixed[..., 0]) ** 2 + (y[..., None] - fixed[..., 1]) ** 2
                 < threshold).any(-1)  # (B, k, A, S)
         wall = wall | np.any(presence & near, axis=-1)
+    if walls is not None:  # broadcast over the vehicles and actions: (B, 1, 1, ...)
+        scene = jax.tree.map(lambda a: a[:, None, None], walls)
+        wall = wall | np.any(presence & touches(x, y, cfg.vehicle_radius + margin, scene, np),
+                             axis=-1)
     rows, stop = np.arange(last.size), last.ravel()
     at_last = lambda a: a.reshape(-1, size)[rows, stop].reshape(queue.shape)
     end = np.empty(queue.shape + (3,))

@@ -22,6 +22,7 @@ from mfsjax.puzzle.frontier import solve_frontier
 from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand_many
 from mfsjax.puzzle.visited import state_key as _key
 from mfsjax.sim.config import SimConfig
+from mfsjax.sim.obstacles import make_obstacles
 from mfsjax.validation import checker
 
 _check = checker("SearchConfig")
@@ -104,24 +105,26 @@ class _Node:
 
 
 def solve(pose, target, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
-          obstacles=None, **options) -> Plan:
+          obstacles=None, walls=None, **options) -> Plan:
     """Depth-first search for a crash-free plan that brings every vehicle to its target.
 
     pose (n, 3), target (n, 2) are the puzzle's vehicles at t_start; cfg is their LF
     SimConfig (cfg.n_vehicles == n, usually `SimConfig(...).lf()`). obstacles (m, 2): fixed
     discs of the vehicles' radius a plan must not touch (the puzzle's other vehicles, frozen).
+    walls: the scene's static obstacles as (segments (M, 4), discs (K, 3)), or None.
     options: the other fields of SearchConfig.
     """
     n = cfg.n_vehicles
     if np.shape(pose) != (n, 3) or np.shape(target) != (n, 2):
         raise ValueError(f"pose {np.shape(pose)} and target {np.shape(target)}: allowed "
                          f"({n}, 3) and ({n}, 2) for cfg.n_vehicles={n}")
-    return solve_many([(pose, target, obstacles)], cfg, t_multi, t_max, **options)[0]
+    return solve_many([(pose, target, obstacles, walls)], cfg, t_multi, t_max, **options)[0]
 
 
 def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
                **options) -> list[Plan]:
-    """`solve` of many puzzles, (pose (n, 3), target (n, 2)[, obstacles (m, 2) or None]) each
+    """`solve` of many puzzles, (pose (n, 3), target (n, 2)[, obstacles (m, 2) or None[, walls
+    (segments, discs) or None]]) each
     with its own n (cfg's n_vehicles is ignored): the searches advance in lockstep as one
     vectorised frontier (`mfsjax.puzzle.frontier`), a round of all of them a fixed number of
     NumPy calls, so a chunk's thousands of puzzles cost tens of microseconds each. Each search
@@ -140,6 +143,9 @@ def _parse(index: int, puzzle) -> tuple:
     chunk, the generators one by one."""
     pose, target, *fixed = puzzle
     pose, target = np.asarray(pose), np.asarray(target)
+    walls = fixed[1] if len(fixed) > 1 and fixed[1] is not None else None
+    if walls is not None:
+        walls = make_obstacles(*walls, xp=np)
     if pose.ndim != 2 or pose.shape[1] != 3 or target.shape != (len(pose), 2):
         raise ValueError(f"puzzle {index}: pose {pose.shape} and target {target.shape}: "
                          f"allowed (n, 3) and (n, 2)")
@@ -147,7 +153,7 @@ def _parse(index: int, puzzle) -> tuple:
     obstacles = np.asarray(obstacles)
     if obstacles.ndim != 2 or obstacles.shape[1] < 2:
         raise ValueError(f"puzzle {index}: obstacles {obstacles.shape}: allowed (m, 2)")
-    return pose, target, obstacles[:, :2]
+    return pose, target, obstacles[:, :2], walls
 
 
 def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Plan]:
@@ -164,8 +170,9 @@ def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Pla
             plans[index] = stop.value
             pending.pop(index, None)
 
-    for index, puzzle in enumerate(puzzles):
-        searches[index] = _search(*(np.asarray(a, dtype=np.float64) for a in puzzle), search)
+    for index, (*arrays, walls) in enumerate(puzzles):
+        searches[index] = _search(*(np.asarray(a, dtype=np.float64) for a in arrays), walls,
+                                  search)
         resume_search(index, None)
     while pending:
         requests = list(pending.items())
@@ -176,9 +183,9 @@ def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Pla
     return plans
 
 
-def _search(pose, target, obstacles, search: SearchConfig):
+def _search(pose, target, obstacles, walls, search: SearchConfig):
     """The search of one puzzle as a generator: it yields each node's expansion request
-    (pose, target, vehicles, None for the preference queues, obstacles), is sent the
+    (pose, target, vehicles, None for the preference queues, obstacles, walls), is sent the
     Expansion, and returns the Plan."""
     n, t_multi, t_max = len(pose), search.t_multi, search.t_max
     max_depth = math.inf if search.horizon is None else search.horizon // t_multi
@@ -193,7 +200,7 @@ def _search(pose, target, obstacles, search: SearchConfig):
             if node.depth >= max_depth:
                 stack.pop()
                 continue
-            node.expansion = yield _request(node, target, obstacles)
+            node.expansion = yield _request(node, target, obstacles, walls)
             _set_order(node, search)
             nodes += 1
         positions = _next_child(node)
@@ -230,10 +237,10 @@ def _search(pose, target, obstacles, search: SearchConfig):
     return Plan(False, np.zeros((0, n, 2)), lf_steps, nodes, deepest, trace)
 
 
-def _request(node: _Node, target, obstacles) -> tuple:
+def _request(node: _Node, target, obstacles, walls) -> tuple:
     """The node's expansion request for `expand_many`: its active vehicles, their preference
     queues, the fixed obstacles."""
-    return node.pose, target, np.flatnonzero(node.active), None, obstacles
+    return node.pose, target, np.flatnonzero(node.active), None, obstacles, walls
 
 
 def _set_order(node: _Node, search: SearchConfig) -> None:

@@ -6,7 +6,8 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from mfsjax.validation import checker, is_real
+from mfsjax.sim import layouts
+from mfsjax.validation import ConfigError, checker, is_real
 
 OBSERVATIONS = ("proximity", "range")
 
@@ -42,6 +43,14 @@ class SimConfig:
     progress_coef: float = 1.0  # potential shaping: coef * (previous - new distance to target)
     min_target_distance: float = 0.6  # scene generators keep each target this far from its vehicle
     observation: str = "proximity"  # or "range": target and ranges in metres (authors' code)
+    scene: str = "open"  # the paper's arena, or one of layouts.SCENES with its obstacles
+    door_width: float = 0.8  # bottleneck: the door; intersection: the corridors' width
+    obstacle_density: float = 0.1  # obstacles: the arena's share covered by discs and boxes
+    grid_size: int = 11  # grid: a JaxNav-style map of grid_size^2 cells of 1 m
+    grid_fill: float = 0.3  # grid: wall cells inside the border, at most this share
+    map_path: str = ""  # map: an occupancy grid (.npy 0/1, or an image, dark = wall), 1 m cells
+    n_maps: int = 64  # obstacles, grid: random maps in the scene's pool
+    scene_seed: int = 0  # the maps' random seed (fixed: every run sees the same pool)
 
     def __post_init__(self) -> None:
         ints = ("n_vehicles", "n_laser", "obs_laser_dim", "substeps", "max_steps")
@@ -71,6 +80,35 @@ class SimConfig:
         free = 2 * (self.arena_half_size - self.vehicle_radius)
         _check(free > 0, "arena_half_size", self.arena_half_size,
                  f"> vehicle_radius ({self.vehicle_radius}) so that a vehicle fits")
+        self._check_scene()
+
+    def _check_scene(self) -> None:
+        _check(self.scene in layouts.SCENES, "scene", self.scene, f"one of {layouts.SCENES}")
+        for name in ("grid_size", "n_maps", "scene_seed"):
+            value = getattr(self, name)
+            _check(isinstance(value, int) and not isinstance(value, bool), name, value, "an int")
+        _check(is_real(self.door_width) and self.door_width > 2 * self.vehicle_radius,
+               "door_width", self.door_width,
+               f"> 2 vehicle_radius = {2 * self.vehicle_radius} (wider than a vehicle)")
+        _check(is_real(self.obstacle_density) and 0 <= self.obstacle_density <= 0.5,
+               "obstacle_density", self.obstacle_density, "a share in [0, 0.5]")
+        _check(self.grid_size >= 3, "grid_size", self.grid_size, ">= 3 (a border and a cell)")
+        _check(is_real(self.grid_fill) and 0 <= self.grid_fill < 1, "grid_fill", self.grid_fill,
+               "a share in [0, 1)")
+        _check(self.n_maps >= 1, "n_maps", self.n_maps, ">= 1")
+        if self.scene == "grid":
+            _check(self.arena_half_size == self.grid_size / 2, "arena_half_size",
+                   self.arena_half_size, f"grid_size / 2 = {self.grid_size / 2} for scene='grid'")
+        if self.scene == "map":
+            _check(bool(self.map_path), "map_path", self.map_path,
+                   "a .npy or .png file for scene='map'")
+        try:
+            layouts.layout(self)
+        except (layouts.SceneError, ValueError) as error:
+            field, value, allowed = (
+                (error.field, error.value, error.allowed) if isinstance(error, layouts.SceneError)
+                else ("map_path", self.map_path, str(error).split("allowed ", 1)[-1]))
+            raise ConfigError("SimConfig", field, value, allowed) from None
 
     @property
     def turning_radius(self) -> float:

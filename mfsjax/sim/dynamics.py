@@ -14,6 +14,7 @@ import numpy as np
 
 from mfsjax.sim.arrays import materialise, sincos
 from mfsjax.sim.config import SimConfig
+from mfsjax.sim.obstacles import touches
 from mfsjax.sim.state import SimState, StepInfo
 
 
@@ -62,7 +63,7 @@ def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, Ste
         moves = moves + active
         chord_x, chord_y = (cos_turn * chord_x - sin_turn * chord_y,
                             sin_turn * chord_x + cos_turn * chord_y)
-        crash_now = collisions(x, y, active, cfg, xp)
+        crash_now = collisions(x, y, active, cfg, xp, state.obstacles)
         reach_now = active & ~crash_now & ((tx - x) ** 2 + (ty - y) ** 2 < cfg.reach_radius ** 2)
         return x, y, chord_x, chord_y, active & ~crash_now & ~reach_now, crashed | crash_now, moves
 
@@ -89,8 +90,9 @@ def _repeat(body, carry, times: int, xp):
     return carry
 
 
-def collisions(x, y, active, cfg: SimConfig, xp=jnp):
-    """(..., n) bool: active vehicles whose disc overlaps another active one's (or a wall).
+def collisions(x, y, active, cfg: SimConfig, xp=jnp, obstacles=None):
+    """(..., n) bool: active vehicles whose disc overlaps another active one's, a wall or one
+    of `obstacles` (an `Obstacles` set, or None).
 
     x, y: (..., n) centres. All n x n pairs at once: under XLA one broadcast beats a loop over
     the n (n - 1) / 2 pairs, whose stacked columns it transposes back every sub-step.
@@ -104,4 +106,6 @@ def collisions(x, y, active, cfg: SimConfig, xp=jnp):
     if cfg.walls:
         wall = cfg.arena_half_size - cfg.vehicle_radius
         hit = hit | (active & ((xp.abs(x) > wall) | (xp.abs(y) > wall)))
+    if obstacles is not None:
+        hit = hit | (active & touches(x, y, cfg.vehicle_radius, obstacles, xp))
     return hit

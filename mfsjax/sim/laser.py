@@ -16,6 +16,7 @@ import numpy as np
 
 from mfsjax.sim.arrays import materialise, sincos
 from mfsjax.sim.config import SimConfig
+from mfsjax.sim.obstacles import obstacle_ranges
 from mfsjax.sim.policy import target_in_vehicle_frame
 from mfsjax.sim.state import SimState
 
@@ -26,7 +27,7 @@ def ray_angles(n_laser: int) -> np.ndarray:
 
 
 def lidar(state: SimState, cfg: SimConfig, xp=jnp):
-    """(..., n, n_laser) range along each ray to the nearest active vehicle (or wall).
+    """(..., n, n_laser) range along each ray to the nearest active vehicle, obstacle or wall.
 
     Ray k of vehicle i points at theta_i + 2 pi k / n_laser from its centre; no hit reads
     cfg.laser_range. The vehicle itself and inactive vehicles are not seen.
@@ -49,6 +50,8 @@ def lidar(state: SimState, cfg: SimConfig, xp=jnp):
         nearest = xp.where(nearer, along, nearest)
         nearest_gap = xp.where(nearer, gap, nearest_gap)
     ranges = xp.where(nearest < np.inf, nearest - xp.sqrt(nearest_gap), cfg.laser_range)
+    if state.obstacles is not None:
+        ranges = xp.minimum(ranges, obstacle_ranges(x, y, ray_x, ray_y, state.obstacles, xp))
     if cfg.walls:
         ranges = xp.minimum(ranges, _wall_distance(x, y, ray_x, ray_y, cfg, xp))
     return xp.clip(ranges, 0.0, cfg.laser_range)

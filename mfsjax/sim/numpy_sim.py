@@ -5,6 +5,7 @@ It is the device code run with xp=numpy, so the two cannot drift apart; float64 
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from mfsjax.sim import dynamics, laser, policy
@@ -13,9 +14,15 @@ from mfsjax.sim.state import SimState, StepInfo
 
 
 def to_numpy(state: SimState) -> SimState:
+    """The state on the host: float64 coordinates, obstacles included."""
+    obstacles = None
+    if state.obstacles is not None:
+        obstacles = jax.tree.map(
+            lambda a: np.asarray(a, np.float64 if np.issubdtype(a.dtype, np.floating)
+                                 else a.dtype), state.obstacles)
     return SimState(pose=np.asarray(state.pose, dtype=np.float64),
                     target=np.asarray(state.target, dtype=np.float64),
-                    active=np.asarray(state.active, dtype=bool))
+                    active=np.asarray(state.active, dtype=bool), obstacles=obstacles)
 
 
 def np_make_state(pose, target) -> SimState:

@@ -1,11 +1,17 @@
-"""Scene generators: random training scenes and crossing "puzzle" scenes (JAX, jit-able)."""
+"""Scene generators: random training scenes and crossing "puzzle" scenes (JAX, jit-able).
+
+`cfg.scene` picks the world: the open arena, or a pool of maps (`mfsjax.sim.layouts`) from
+which a scene draws one map and spawns vehicles and targets at its free points.
+"""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
+from mfsjax.sim import layouts
 from mfsjax.sim.config import SimConfig
+from mfsjax.sim.obstacles import Obstacles
 from mfsjax.sim.state import SimState
 
 N_CANDIDATES = 32  # rejection-sampling candidates per placed point
@@ -23,12 +29,15 @@ def make_state(pose, target, cfg: SimConfig) -> SimState:
     return SimState(pose=pose, target=target, active=jnp.ones(pose.shape[:-1], dtype=bool))
 
 
-def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anchor_dist=0.0):
+def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anchor_dist=0.0,
+                 map_id=0):
     """Give every point with placed=False a random free position, one after another.
 
     A new point keeps min_dist from every placed point (including the ones placed before it in
     this call) and, when `anchor` (n, 2) is given, anchor_dist from its own anchor. The first
-    of N_CANDIDATES uniform candidates that fits is taken, else the one with the most room.
+    of N_CANDIDATES candidates that fits is taken, else the one with the most room. Candidates
+    are uniform in the open arena, else free points of map `map_id` of the scene, in the region
+    across from the anchor (without one, point i's region is i modulo the regions).
     Returns the (n, 2) positions.
     """
     n = points.shape[0]
@@ -40,17 +49,17 @@ def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anc
         points, placed = carry
         others = placed & (jnp.arange(n) != i)
         spot = _free_spot(keys[i], points, others, min_dist, cfg,
-                          None if anchor is None else anchor[i], anchor_dist)
+                          None if anchor is None else anchor[i], anchor_dist, i, map_id)
         return points.at[i].set(jnp.where(placed[i], points[i], spot)), placed.at[i].set(True)
 
     return jax.lax.fori_loop(0, n, place, (points, placed))[0]
 
 
 def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=None,
-                      anchor_dist=0.0, slots: int | None = None):
+                      anchor_dist=0.0, slots: int | None = None, map_id=None):
     """`place_points` for E scenes at once (keys (E,), points (E, n, 2), placed (E, n), anchor
-    (E, n, 2)): the same positions bit for bit, but candidates are drawn only for the points
-    to place, not for all E n.
+    (E, n, 2), map_id (E,) or None for map 0): the same positions bit for bit, but candidates
+    are drawn only for the points to place, not for all E n.
 
     Each pass places every scene's first unplaced point, up to `slots` of them (default
     E // 8, at least 1), so a scene's points still go in order; passes repeat until none is
@@ -58,8 +67,10 @@ def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=Non
     """
     num, n = placed.shape
     slots = min(num, max(1, num // 8) if slots is None else slots)
-    spot_for = jax.vmap(lambda key, i, points, others, anchor: _free_spot(
-        jax.random.split(key, n)[i], points, others, min_dist, cfg, anchor, anchor_dist))
+    map_id = jnp.zeros(num, jnp.int32) if map_id is None else map_id
+    spot_for = jax.vmap(lambda key, i, points, others, anchor, map_id: _free_spot(
+        jax.random.split(key, n)[i], points, others, min_dist, cfg, anchor, anchor_dist, i,
+        map_id))
 
     def place_next(carry):
         points, placed = carry
@@ -69,7 +80,7 @@ def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=Non
         scene, i = rows // n, rows % n  # scene == num for unused slots: their writes drop
         others = placed[scene] & (jnp.arange(n) != i[:, None])
         spot = spot_for(keys[scene], i, points[scene], others,
-                        None if anchor is None else anchor[scene, i])
+                        None if anchor is None else anchor[scene, i], map_id[scene])
         return (points.at[scene, i].set(spot, mode="drop"),
                 placed.at[scene, i].set(True, mode="drop"))
 
@@ -78,13 +89,20 @@ def place_points_many(keys, points, placed, min_dist, cfg: SimConfig, anchor=Non
     return points
 
 
-def _free_spot(key, points, others, min_dist, cfg: SimConfig, anchor, anchor_dist):
-    """One point's position: the first of N_CANDIDATES uniform candidates that keeps min_dist
-    from the `others` (n,) of `points` and anchor_dist from `anchor` (None: no anchor), else
-    the candidate with the most room. Coordinates are kept apart, candidates along the last
-    axis, which XLA vectorises (a last axis of 2 coordinates it does not)."""
-    low = cfg.arena_half_size - cfg.vehicle_radius
-    candidates = jax.random.uniform(key, (N_CANDIDATES, 2), minval=-low, maxval=low)
+def _free_spot(key, points, others, min_dist, cfg: SimConfig, anchor, anchor_dist, slot=0,
+               map_id=0):
+    """One point's position: the first of N_CANDIDATES candidates that keeps min_dist from the
+    `others` (n,) of `points` and anchor_dist from `anchor` (None: no anchor), else the
+    candidate with the most room. Coordinates are kept apart, candidates along the last axis,
+    which XLA vectorises (a last axis of 2 coordinates it does not)."""
+    layout = layouts.layout(cfg)
+    if layout is None:
+        low = cfg.arena_half_size - cfg.vehicle_radius
+        candidates = jax.random.uniform(key, (N_CANDIDATES, 2), minval=-low, maxval=low)
+    else:
+        region = (slot % layout.n_regions if anchor is None else layouts.partner(
+            layouts.region_of(anchor[0], anchor[1], layout.regions, jnp), layout.n_regions))
+        candidates = _spawn_candidates(key, layout, map_id, region)
     cx, cy = candidates[:, 0], candidates[:, 1]
     distance = lambda x, y: jnp.sqrt((cx - x) ** 2 + (cy - y) ** 2)
     gap = distance(points[:, :1], points[:, 1:])  # (n, N_CANDIDATES)
@@ -93,6 +111,27 @@ def _free_spot(key, points, others, min_dist, cfg: SimConfig, anchor, anchor_dis
         room = jnp.minimum(room, distance(anchor[0], anchor[1]) - anchor_dist)
     fits = room > 0
     return candidates[jnp.where(jnp.any(fits), jnp.argmax(fits), jnp.argmax(room))]
+
+
+def _spawn_candidates(key, layout: layouts.Layout, map_id, region):
+    """(N_CANDIDATES, 2) free points of one map and region, each moved by the layout's jitter."""
+    k_index, k_jitter = jax.random.split(key)
+    count = jnp.asarray(layout.spawn_count)[map_id, region]
+    index = jnp.minimum((jax.random.uniform(k_index, (N_CANDIDATES,)) * count).astype(jnp.int32),
+                        count - 1)
+    points = jnp.asarray(layout.spawn, jnp.float32)[map_id, region, index]
+    return points + jax.random.uniform(k_jitter, points.shape, minval=-layout.jitter,
+                                       maxval=layout.jitter)
+
+
+def scene_obstacles(map_id, cfg: SimConfig) -> Obstacles:
+    """Map `map_id` (an int32 array) of the scene's pool as the state's obstacle set."""
+    layout = layouts.layout(cfg)
+    pick = lambda array, dtype: jnp.asarray(array, dtype)[map_id]
+    return Obstacles(segments=pick(layout.segments, jnp.float32),
+                     segment_mask=pick(layout.segment_mask, bool),
+                     discs=pick(layout.discs, jnp.float32), disc_mask=pick(layout.disc_mask, bool),
+                     map_id=jnp.asarray(map_id, jnp.int32))
 
 
 def spawn_gap(cfg: SimConfig) -> float:
@@ -107,16 +146,24 @@ def random_heading(key, n):
 
 def reset(key, cfg: SimConfig) -> SimState:
     """A random training scene: vehicles spawn_gap apart, targets as far apart and at least
-    cfg.min_target_distance from their own vehicle; headings uniform."""
+    cfg.min_target_distance from their own vehicle; headings uniform. In a scene with maps,
+    one map of the pool, and each target in the region across from its vehicle."""
     n = cfg.n_vehicles
-    k_pos, k_theta, k_target = jax.random.split(key, 3)
+    layout = layouts.layout(cfg)
+    if layout is None:
+        k_pos, k_theta, k_target = jax.random.split(key, 3)
+        map_id, obstacles = 0, None
+    else:
+        k_pos, k_theta, k_target, k_map = jax.random.split(key, 4)
+        map_id = jax.random.randint(k_map, (), 0, len(layout.segments))
+        obstacles = scene_obstacles(map_id, cfg)
     gap = spawn_gap(cfg)
     none = jnp.zeros(n, dtype=bool)
-    position = place_points(k_pos, jnp.zeros((n, 2)), none, gap, cfg)
+    position = place_points(k_pos, jnp.zeros((n, 2)), none, gap, cfg, map_id=map_id)
     target = place_points(k_target, jnp.zeros((n, 2)), none, gap, cfg, anchor=position,
-                          anchor_dist=cfg.min_target_distance)
+                          anchor_dist=cfg.min_target_distance, map_id=map_id)
     pose = jnp.concatenate([position, random_heading(k_theta, n)[:, None]], axis=-1)
-    return make_state(pose, target, cfg)
+    return make_state(pose, target, cfg).replace(obstacles=obstacles)
 
 
 def crossing_scene(key, cfg: SimConfig, radius: float = 1.0, jitter: float = 0.3,

@@ -16,6 +16,7 @@ class SimState:
     pose: Array  # (..., n, 3) x, y, theta of each vehicle's centre
     target: Array  # (..., n, 2) x, y of each vehicle's target
     active: Array  # (..., n) bool: still driving (not arrived, not crashed)
+    obstacles: Any = None  # an `Obstacles` set, or None: the open arena (no obstacles)
 
 
 class StepInfo(NamedTuple):
