@@ -37,6 +37,7 @@ from mfsjax.fidelity import COST_MODELS, PAPER_MODEL_NOTE, data_cost, level_cost
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
+from mfsjax.sim.layouts import scene_record
 from mfsjax.train import METHODS, check_compatible, plot_scores, train
 from mfsjax.validation import require_all
 
@@ -207,7 +208,8 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
                          "eval_every": base.eval_every, "num_envs": base.num_envs,
                          "n_vehicles": sim_cfg.n_vehicles, "n_laser": sim_cfg.n_laser,
                          "fidelity": [list(level) for level in base.fidelity],
-                         "empty_buffer_at_switch": base.empty_buffer_at_switch},
+                         "empty_buffer_at_switch": base.empty_buffer_at_switch,
+                         **scene_record(sim_cfg)},
             "paper": {**PAPER, "saving": {str(k): v for k, v in PAPER["saving"].items()}}}
 
 

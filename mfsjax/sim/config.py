@@ -45,7 +45,7 @@ class SimConfig:
     observation: str = "proximity"  # or "range": target and ranges in metres (authors' code)
     scene: str = "open"  # the paper's arena, or one of layouts.SCENES with its obstacles
     door_width: float = 0.8  # bottleneck: the door; intersection: the corridors' width
-    obstacle_density: float = 0.1  # obstacles: the arena's share covered by discs and boxes
+    obstacle_density: float = 0.05  # obstacles: the arena's share covered by discs and boxes
     grid_size: int = 11  # grid: a JaxNav-style map of grid_size^2 cells of 1 m
     grid_fill: float = 0.3  # grid: wall cells inside the border, at most this share
     map_path: str = ""  # map: an occupancy grid (.npy 0/1, or an image, dark = wall), 1 m cells

@@ -76,6 +76,18 @@ def scene_key(cfg) -> tuple:
             cfg.scene_seed)
 
 
+SCENE_FIELDS = {  # the SimConfig fields each scene reads, beyond the vehicles and the arena
+    "open": ("walls",), "obstacles": ("walls", "obstacle_density", "n_maps", "scene_seed"),
+    "grid": ("grid_size", "grid_fill", "n_maps", "scene_seed"), "bottleneck": ("door_width",),
+    "intersection": ("door_width",), "map": ("map_path",)}
+
+
+def scene_record(cfg) -> dict:
+    """The scene and its parameters, for a results.json's protocol."""
+    fields = ("vehicle_radius", "arena_half_size", "laser_range") + SCENE_FIELDS[cfg.scene]
+    return {"scene": cfg.scene, "scene_params": {name: getattr(cfg, name) for name in fields}}
+
+
 def layout(cfg) -> Layout | None:
     """The scene's layout, None for the open arena; SceneError if it cannot hold its vehicles."""
     return None if cfg.scene == "open" else _build(scene_key(cfg))
