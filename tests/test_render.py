@@ -7,6 +7,7 @@ from PIL import Image
 
 from mfsjax import sim
 from mfsjax.sim import render
+from mfsjax.sim.obstacles import with_obstacles
 
 
 def two_vehicles(n_laser):
@@ -114,3 +115,14 @@ def test_episode_format_follows_the_suffix(tmp_path):
             render.save_episode(states, cfg, tmp_path / "episode.mp4")
     else:
         assert render.save_episode(states, cfg, tmp_path / "episode.mp4", dpi=40).stat().st_size
+
+
+def test_obstacles_are_drawn_and_rays_stop_at_them():
+    cfg = sim.SimConfig(n_vehicles=1, n_laser=4)
+    state = sim.make_state([[0.0, 0.0, 0.0]], [[1.0, 1.0]], cfg)
+    state = with_obstacles(state, segments=[(0.5, -1, 0.5, 1)], discs=[(-1.0, 0.0, 0.2)])
+    fig = render.draw_state(state, cfg)
+    pillar, walls = gids(fig, "obstacles")  # patches come before collections
+    assert len(walls.get_segments()) == 1 and pillar.radius == pytest.approx(0.2)
+    (rays,) = gids(fig, "rays")
+    assert np.allclose(rays.get_segments()[0][-1], [0.5, 0.0])  # the east ray ends at the wall

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
 import numpy as np
 from matplotlib import animation
 from matplotlib.axes import Axes
@@ -65,6 +66,8 @@ def draw_state(state: SimState, cfg: SimConfig, ax: Axes | None = None, *, crash
     a = cfg.arena_half_size
     ax.add_patch(Rectangle((-a, -a), 2 * a, 2 * a, fill=False, edgecolor="black", lw=1.0,
                            gid="arena"))
+    if state.obstacles is not None:
+        a = max(a, _draw_obstacles(ax, state.obstacles))
     if rays and cfg.n_laser > 0:
         ax.add_collection(_ray_lines(state, cfg, len(status)))
     for i, (pose, target, how) in enumerate(zip(state.pose, state.target, status)):
@@ -77,6 +80,21 @@ def draw_state(state: SimState, cfg: SimConfig, ax: Axes | None = None, *, crash
     if title is not None:
         ax.set_title(title, fontsize=9)
     return ax.figure
+
+
+def _draw_obstacles(ax: Axes, obstacles) -> float:
+    """Segments as dark walls, discs as grey pillars (gid "obstacles"); returns the largest
+    coordinate drawn, so that a map bigger than the arena stays in view."""
+    segments = obstacles.segments[obstacles.segment_mask]
+    discs = obstacles.discs[obstacles.disc_mask]
+    ax.add_collection(LineCollection(segments.reshape(-1, 2, 2), colors="0.25", linewidths=2.5,
+                                     gid="obstacles"))
+    for x, y, r in discs:
+        ax.add_patch(Circle((x, y), r, facecolor="0.6", edgecolor="0.25", gid="obstacles"))
+    reach = [np.abs(segments).max(initial=0.0)]
+    if len(discs):
+        reach.append((np.abs(discs[:, :2]) + discs[:, 2:]).max())
+    return float(max(reach))
 
 
 def _ray_lines(state: SimState, cfg: SimConfig, n: int) -> LineCollection:
@@ -147,7 +165,7 @@ def save_episode(states: SimState, cfg: SimConfig, path, infos: StepInfo | None 
 
     def draw(t):
         ax.clear()
-        frame = SimState(pose=states.pose[t], target=states.target[t], active=states.active[t])
+        frame = jax.tree.map(lambda x: x[t], states)
         draw_state(frame, cfg, ax, crashed=None if crashed is None else crashed[t],
                    arrived=None if arrived is None else arrived[t], rays=rays,
                    title=f"step {t}")
