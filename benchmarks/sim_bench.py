@@ -72,6 +72,7 @@ from mfsjax.sim.timing import (
     fidelities,
     initial_states,
     interleaved_median_seconds,
+    make_naive_rollout,
     median_seconds,
     numpy_episode,
     unbatch,
@@ -249,12 +250,26 @@ class JaxNavRow(NamedTuple):
     jax_devices: int
 
 
+def jax_run_on_jaxnav_maps(n_laser: int, map_name: str, n_envs: int, steps: int,
+                           cfg: sim.SimConfig) -> Callable[[], object]:
+    """Ours' naive rollout from JaxNav's own starts, goals and maps (the occupancy arrays of
+    its resets, as segments), split over the local devices."""
+    from mfsjax.interop.jaxnav import states_from_jaxnav
+
+    _, states = jaxnav_starts(jaxnav_env(n_laser, map_name, cfg), n_envs)
+    ours = split_envs(states_from_jaxnav(states, cfg))
+    rollout = make_naive_rollout(cfg, steps)
+    return lambda: jax.block_until_ready(rollout(ours))
+
+
 def jaxnav_row(n_laser: int, map_name: str, n_envs: int, args) -> JaxNavRow:
-    """Ours and (when args.jaxnav_ok) JaxNav at the same agents, rays and E, sampled in turn."""
+    """Ours and (when args.jaxnav_ok) JaxNav at the same agents, rays and E, on the same maps,
+    sampled in turn; without JaxNav, ours in the open arena."""
     cfg = bench_config(Fidelity(n_laser, args.substeps), matched_obs=args.matched_obs)
     runs = [jax_run(cfg, n_envs, args.steps)]
     if args.jaxnav_ok:
-        runs.append(jaxnav_run(n_laser, map_name, n_envs, args.steps, cfg))
+        runs = [jax_run_on_jaxnav_maps(n_laser, map_name, n_envs, args.steps, cfg),
+                jaxnav_run(n_laser, map_name, n_envs, args.steps, cfg)]
     ours, *theirs = [vehicle_rates(cfg.n_vehicles, t, n_envs, args.steps)[0]
                      for t in interleaved_median_seconds(runs, args.repeats)]
     jaxnav = theirs[0] if theirs else None
@@ -505,8 +520,10 @@ def run_jaxnav(args, meta: dict) -> dict:
     meta.update(jaxnav=reason or _jaxnav_version(),
                 method="jitted, vmapped lax.scan rollouts of step + observe of every agent, "
                        "warm calls, median of repeats, ours and JaxNav's sampled in turn, "
-                       "both split over the jax devices; ours: naive policy, "
-                       f"{args.substeps} sub-steps; JaxNav: go-to-goal action, step_env (no "
+                       "both split over the jax devices, on the same maps (JaxNav's resets' "
+                       "occupancy arrays, ours as grid_segments) from the same starts and "
+                       f"goals; ours: naive policy, {args.substeps} sub-steps, exact "
+                       "ray-segment lidar; JaxNav: go-to-goal action, step_env (no "
                        "auto-reset), its defaults but agents, beams and lidar range")
     return {"meta": meta, "jaxnav": [r._asdict() for r in rows]}
 

@@ -1,0 +1,47 @@
+"""JaxNav's maps and scenes in our simulator: the same occupancy grids as segments, the same
+starts and goals, so that the two can be timed and their lidars compared on identical worlds.
+
+Only NumPy and JAX are needed here: the arrays come from a JaxNav `State` (jaxmarl's
+`jaxmarl.environments.jaxnav`), whose `map_data[i, j]` is the cell of row i (y) and column j
+(x) with 1 m cells from the origin, as `mfsjax.sim.grid_segments` reads a grid.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from mfsjax.sim import SimConfig, SimState
+from mfsjax.sim.gridmap import grid_segments
+from mfsjax.sim.obstacles import Obstacles
+
+
+def grids_to_obstacles(grids, cell_size: float = 1.0) -> Obstacles:
+    """(E, H, W) occupancy grids -> Obstacles with segments (E, M, 4) padded to the longest
+    map's count (masked), no discs; map_id -1 (a user's own sets)."""
+    grids = np.asarray(grids)
+    per_map = [grid_segments(g, cell_size) for g in grids.reshape((-1,) + grids.shape[-2:])]
+    m = max(1, max(len(s) for s in per_map))
+    segments = np.zeros((len(per_map), m, 4), np.float32)
+    mask = np.zeros((len(per_map), m), bool)
+    for i, s in enumerate(per_map):
+        segments[i, :len(s)], mask[i, :len(s)] = s, True
+    batch = grids.shape[:-2]
+    return Obstacles(segments=jnp.asarray(segments.reshape(batch + (m, 4))),
+                     segment_mask=jnp.asarray(mask.reshape(batch + (m,))),
+                     discs=jnp.zeros(batch + (0, 3), jnp.float32),
+                     disc_mask=jnp.zeros(batch + (0,), bool),
+                     map_id=jnp.full(batch, -1, jnp.int32))
+
+
+def states_from_jaxnav(state, cfg: SimConfig) -> SimState:
+    """Our SimState of a (batched) JaxNav State: its agents' positions, headings and goals on
+    its maps, every vehicle active. cfg fixes the vehicle count, which must be JaxNav's."""
+    pos, theta = np.asarray(state.pos), np.asarray(state.theta)
+    if pos.shape[-2] != cfg.n_vehicles:
+        raise ValueError(f"n_vehicles={cfg.n_vehicles}: allowed JaxNav's agent count "
+                         f"{pos.shape[-2]}")
+    pose = np.concatenate([pos[..., :2], theta[..., None]], axis=-1).astype(np.float32)
+    return SimState(pose=jnp.asarray(pose), target=jnp.asarray(state.goal, jnp.float32),
+                    active=jnp.ones(pose.shape[:-1], bool),
+                    obstacles=grids_to_obstacles(state.map_data))
