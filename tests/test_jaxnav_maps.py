@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from mfsjax.interop.jaxnav import grids_to_obstacles
-from mfsjax.sim.obstacles import clearance, make_obstacles, obstacle_ranges
 from mfsjax.sim.gridmap import grid_segments
+from mfsjax.sim.obstacles import clearance, make_obstacles, obstacle_ranges
 
 jaxnav_env = pytest.importorskip("jaxmarl.environments.jaxnav.jaxnav_env")
 
