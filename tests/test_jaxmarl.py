@@ -15,7 +15,7 @@ from jaxmarl.wrappers.baselines import LogWrapper  # noqa: E402
 
 from mfsjax.env import NavigationEnv  # noqa: E402
 from mfsjax.interop.jaxmarl import JaxMARLNavigation  # noqa: E402
-from mfsjax.sim import SimConfig  # noqa: E402
+from mfsjax.sim import SimConfig, observe  # noqa: E402
 
 CFG = SimConfig(n_vehicles=3, n_laser=8, max_steps=10)
 STEPS = 15  # past the time limit at step 10
@@ -180,3 +180,16 @@ def test_importing_mfsjax_does_not_import_jaxmarl():
     code = ("import sys, mfsjax, mfsjax.env, mfsjax.interop; "
             "assert 'jaxmarl' not in sys.modules, 'jaxmarl imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_the_adapter_takes_a_scene_and_its_walls():
+    cfg = SimConfig(n_vehicles=2, n_laser=8, max_steps=5, scene="bottleneck")
+    env = JaxMARLNavigation(cfg)
+    obs, state = jax.jit(env.reset)(jax.random.key(0))
+    assert state.sim.obstacles is not None and bool(state.sim.obstacles.segment_mask.any())
+    step = jax.jit(env.step)
+    for t in range(7):  # across the time-limit reset, which draws a new scene of the same map
+        actions = as_dict(env, actions_at(t)[:2])
+        obs, state, reward, done, info = step(jax.random.key(t), state, actions)
+        assert state.sim.obstacles.segments.shape == (6, 4)
+    np.testing.assert_allclose(obs[env.agents[0]], observe(state.sim, cfg)[0], atol=1e-6)

@@ -2,6 +2,10 @@
 ConfigError become `error: <field>=<value> is invalid: allowed ...` on stderr, exit status 2,
 before Hydra's main (and so before anything compiles)."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from experiments import run as runner
@@ -38,3 +42,16 @@ def test_config_errors_keep_their_message():
     assert str(error.within("MFSConfig.search")).startswith("MFSConfig.search.num_envs=0 ")
     assert str(ConfigError("", "resume", True, "x", context=" here")) == (
         "resume=True is invalid here: allowed x")
+
+
+@pytest.mark.parametrize("override, message", [
+    ("sim.door_width=0.3", "SimConfig.door_width=0.3 is invalid: allowed > 2 vehicle_radius"),
+    ("sim.n_vehicles=90", "SimConfig.n_vehicles=90 is invalid: allowed fewer vehicles"),
+])
+def test_a_scene_that_cannot_work_is_one_line_and_exit_2(override, message, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "experiments.run", "experiment=demo",
+                           "sim.scene=bottleneck", override, f"hydra.run.dir={tmp_path}"],
+                          cwd=Path(__file__).parents[1], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.startswith(f"error: {message}") and done.stderr.count("\n") == 1
