@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from mfsjax.puzzle.actions import ACTIONS, INVERSE, combined_order, queues_in_frame
-from mfsjax.puzzle.lf import arc_table
+from mfsjax.puzzle.lf import arc_table, steer_points
 from mfsjax.puzzle.visited import state_keys
 from mfsjax.sim import dynamics
 from mfsjax.sim.config import SimConfig
@@ -329,7 +329,8 @@ def _trajectories(setup: _Setup, start, aim):
     action of their preference queues: queue (V, A); sub-step positions x, y and presence
     (S, V, A) (present up to the sub-step it arrives at); arrived (V, A); end (V, A, 3)."""
     c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
-    dx, dy = aim[:, 0] - start[:, 0], aim[:, 1] - start[:, 1]
+    steer = steer_points(start, aim, setup.cfg)
+    dx, dy = steer[:, 0] - start[:, 0], steer[:, 1] - start[:, 1]
     queue = queues_in_frame(dx * c + dy * s, dy * c - dx * s, setup.cfg, setup.actions)
     ahead, side = setup.sweeps.take(queue, 2)  # (S, V, A) each
     c, s = c[:, None], s[:, None]

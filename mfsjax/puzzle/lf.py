@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from mfsjax.puzzle.actions import ACTIONS, preference_queues
-from mfsjax.sim import dynamics
+from mfsjax.sim import dynamics, geodesic
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.obstacles import touches
 
@@ -89,7 +89,7 @@ def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0,
         aim = np.stack([np.asarray(requests[i][1], dtype=np.float64)[v]
                         for i, v in zip(indices, vehicles)])  # (B, k, 2)
         given = [requests[i][3] for i in indices]
-        preferred = (preference_queues(start, aim, cfg, n_actions)
+        preferred = (preference_queues(start, steer_points(start, aim, cfg), cfg, n_actions)
                      if any(q is None for q in given) else None)
         queue = np.stack([preferred[b] if q is None else np.asarray(q)
                           for b, q in enumerate(given)])  # (B, k, A)
@@ -102,6 +102,14 @@ def expand_many(requests, cfg: SimConfig, t_multi: int, margin: float = 0.0,
             expansions[i] = Expansion(vehicles=vehicles[b], queue=queue[b], pose=pose[b],
                                       arrived=arrived[b], wall=wall[b], pair_crash=pair_crash[b])
     return expansions
+
+
+def steer_points(start, aim, cfg: SimConfig):
+    """Where the vehicles at `start` (..., 3) steer for targets `aim` (..., 2): the targets,
+    or with cfg.waypoint_lookahead > 0 the waypoints on the way around the walls."""
+    if cfg.waypoint_lookahead == 0:
+        return aim
+    return geodesic.aim_point(start[..., :2], aim, cfg, np)
 
 
 def _obstacles(request) -> np.ndarray:

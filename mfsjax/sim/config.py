@@ -10,6 +10,8 @@ from mfsjax.sim import layouts
 from mfsjax.validation import ConfigError, checker, is_real
 
 OBSERVATIONS = ("proximity", "range")
+PROGRESS = ("euclid", "geodesic")
+ONE_MAP = ("bottleneck", "intersection", "map")  # scenes whose pool is one fixed map
 
 
 _check = checker("SimConfig")
@@ -51,6 +53,8 @@ class SimConfig:
     map_path: str = ""  # map: an occupancy grid (.npy 0/1, or an image, dark = wall), 1 m cells
     n_maps: int = 64  # obstacles, grid: random maps in the scene's pool
     scene_seed: int = 0  # the maps' random seed (fixed: every run sees the same pool)
+    progress: str = "euclid"  # shaping by straight-line distance, or "geodesic" (around walls)
+    waypoint_lookahead: float = 0.0  # > 0: aim at the point this far along the way (metres)
 
     def __post_init__(self) -> None:
         ints = ("n_vehicles", "n_laser", "obs_laser_dim", "substeps", "max_steps")
@@ -102,6 +106,14 @@ class SimConfig:
         if self.scene == "map":
             _check(bool(self.map_path), "map_path", self.map_path,
                    "a .npy or .png file for scene='map'")
+        _check(self.progress in PROGRESS, "progress", self.progress, f"one of {PROGRESS}")
+        _check(is_real(self.waypoint_lookahead) and self.waypoint_lookahead >= 0,
+               "waypoint_lookahead", self.waypoint_lookahead, "metres >= 0 (0: the target)")
+        one_map = f"'euclid' unless scene is one of {ONE_MAP} (one fixed map)"
+        _check(self.progress == "euclid" or self.scene in ONE_MAP, "progress", self.progress,
+               one_map)
+        _check(self.waypoint_lookahead == 0 or self.scene in ONE_MAP, "waypoint_lookahead",
+               self.waypoint_lookahead, f"0 unless scene is one of {ONE_MAP} (one fixed map)")
         try:
             layouts.layout(self)
         except (layouts.SceneError, ValueError) as error:

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mfsjax.sim import geodesic
 from mfsjax.sim.arrays import materialise, sincos
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.obstacles import touches
@@ -53,7 +54,7 @@ def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, Ste
     cos_turn, sin_turn = 1 - 2 * sin_half ** 2, 2 * sin_half * cos_half
     chord_x = chord * (cos_t * cos_half - sin_t * sin_half)
     chord_y = chord * (sin_t * cos_half + cos_t * sin_half)
-    start_distance = xp.sqrt((tx - x) ** 2 + (ty - y) ** 2)
+    start_distance = _distance(x, y, state.target, cfg, xp)
     no = xp.zeros_like(state.active)
 
     def substep(carry):
@@ -71,13 +72,20 @@ def step(state: SimState, action, cfg: SimConfig, xp=jnp) -> tuple[SimState, Ste
     x, y, _, _, active, crashed, moves = _repeat(substep, carry, cfg.substeps, xp)
     arrived = state.active & ~active & ~crashed  # every other stop is an arrival
     theta = wrap_angle(theta + moves * 2 * half)
-    end_distance = xp.sqrt((tx - x) ** 2 + (ty - y) ** 2)
+    end_distance = _distance(x, y, state.target, cfg, xp)
     shaping = xp.where(state.active, cfg.progress_coef * (start_distance - end_distance), 0.0)
     reward = shaping + cfg.r_reach * arrived + cfg.r_crash * crashed
     info = StepInfo(reward=reward, shaping=shaping, crashed=crashed, arrived=arrived,
                     active=active)
     pose = xp.stack([x, y, theta], axis=-1)
     return state.replace(pose=pose, active=active), info
+
+
+def _distance(x, y, target, cfg: SimConfig, xp):
+    """Distance to the target that progress shaping counts: straight, or around the walls."""
+    if cfg.progress == "geodesic":
+        return geodesic.geodesic_distance(xp.stack([x, y], axis=-1), target, cfg, xp)
+    return xp.sqrt((target[..., 0] - x) ** 2 + (target[..., 1] - y) ** 2)
 
 
 def _repeat(body, carry, times: int, xp):

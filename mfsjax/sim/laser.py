@@ -17,7 +17,7 @@ import numpy as np
 from mfsjax.sim.arrays import materialise, sincos
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.obstacles import obstacle_ranges
-from mfsjax.sim.policy import target_in_vehicle_frame
+from mfsjax.sim.policy import aim_in_vehicle_frame
 from mfsjax.sim.state import SimState
 
 
@@ -110,7 +110,7 @@ def observe(state: SimState, cfg: SimConfig, xp=jnp):
     # Each piece is computed before the observation is assembled: fused into the assembly, XLA
     # evaluates its producers (the heading's update and its sine and cosine) once per slot.
     metres = cfg.observation == "range"
-    local = target_in_vehicle_frame(state, xp)
+    local = aim_in_vehicle_frame(state, cfg, xp)
     local = materialise(local if metres else local / (2 * cfg.arena_half_size), xp)
     if cfg.n_laser == 0:
         return _with_constant_block(local, cfg.laser_range if metres else 0.0,

@@ -90,11 +90,12 @@ def scene_record(cfg) -> dict:
 
 def layout(cfg) -> Layout | None:
     """The scene's layout, None for the open arena; SceneError if it cannot hold its vehicles."""
-    return None if cfg.scene == "open" else _build(scene_key(cfg))
+    return None if cfg.scene == "open" else build_layout(scene_key(cfg))
 
 
 @functools.cache
-def _build(key: tuple) -> Layout:
+def build_layout(key: tuple) -> Layout:
+    """The layout of a `scene_key`, built once per key."""
     (scene, n, radius, half, door, density, grid_size, fill, map_path, n_maps,
      seed) = key
     setting = dict(n=n, radius=radius, bounds=(half, half))
