@@ -39,6 +39,7 @@ from tqdm import tqdm
 from experiments.conf import ExperimentConfig, to_dataclass
 from mfsjax import sim
 from mfsjax.puzzle import SearchConfig, solve
+from mfsjax.sim.layouts import scene_record
 from mfsjax.validation import require_all
 
 PAPER = {  # Table 1: t_multi -> rate and mean steps for n = 2..6 (t_max = 10^4)
@@ -87,20 +88,26 @@ def _validate(exp) -> None:
 
 
 def make_scenes(sim_cfg: sim.SimConfig, scene: str, count: int, seed: int, n: int):
-    """(pose (count, n, 3), target (count, n, 2)) as float64, one key per scene."""
+    """(pose (count, n, 3), target (count, n, 2)) as float64, one key per scene, and each
+    scene's walls (segments, discs) where sim.scene has maps (None per scene otherwise)."""
     cfg = sim_cfg.replace(n_vehicles=n)
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), n), count)
     states = jax.jit(jax.vmap(SCENES[scene], in_axes=(0, None)), static_argnums=1)(keys, cfg)
-    return np.asarray(states.pose, np.float64), np.asarray(states.target, np.float64)
+    walls = [None] * count
+    if states.obstacles is not None:
+        o = sim.to_numpy(states).obstacles
+        walls = [(o.segments[i][o.segment_mask[i]], o.discs[i][o.disc_mask[i]])
+                 for i in range(count)]
+    return np.asarray(states.pose, np.float64), np.asarray(states.target, np.float64), walls
 
 
 def solve_cell(task):
     """Worker: solve one cell's puzzles -> (task key, per-puzzle outcomes)."""
-    key, pose, target, cfg, options = task
+    key, pose, target, walls, cfg, options = task
     rows = []
-    for p, t in zip(pose, target):
+    for p, t, w in zip(pose, target, walls):
         start = time.perf_counter()
-        plan = solve(p, t, cfg, **options)
+        plan = solve(p, t, cfg, walls=w, **options)
         rows.append((plan.success, plan.lf_steps, plan.nodes, plan.depth,
                      time.perf_counter() - start))
     return key, rows
@@ -131,8 +138,8 @@ def timing(sim_cfg, scene, count, seed) -> dict:
     """Single-process wall time of the default search (t_multi 2, t_max 100) per puzzle."""
     out = {}
     for n in (2, 3):
-        pose, target = make_scenes(sim_cfg, scene, count, seed + 1, n)
-        _, rows = solve_cell((None, pose, target, sim_cfg.replace(n_vehicles=n), {}))
+        pose, target, walls = make_scenes(sim_cfg, scene, count, seed + 1, n)
+        _, rows = solve_cell((None, pose, target, walls, sim_cfg.replace(n_vehicles=n), {}))
         wall = np.array([r[4] for r in rows])
         out[f"ms_per_puzzle_{n}_vehicles"] = float(1e3 * wall.mean())
         out[f"p95_ms_{n}_vehicles"] = float(1e3 * np.percentile(wall, 95))
@@ -191,13 +198,13 @@ def run(cfg, run_dir: Path) -> dict:
     start = time.perf_counter()
     tasks = []
     for n in vehicles:
-        pose, target = make_scenes(sim_cfg, exp.scene, exp.scenes, cfg.seed, n)
+        pose, target, walls = make_scenes(sim_cfg, exp.scene, exp.scenes, cfg.seed, n)
         for v in variants:
             for b in budgets:
                 for t in t_multis:
                     options = dict(VARIANTS[v], t_multi=t, t_max=b)
-                    tasks.append(((v, b, n, t), pose, target, sim_cfg.replace(n_vehicles=n),
-                                  options))
+                    tasks.append(((v, b, n, t), pose, target, walls,
+                                  sim_cfg.replace(n_vehicles=n), options))
     tasks.sort(key=lambda task: -task[0][1] * task[0][2])  # big cells first: better balance
     if exp.workers > 1:
         with multiprocessing.get_context("spawn").Pool(exp.workers) as pool:
@@ -230,6 +237,7 @@ def run(cfg, run_dir: Path) -> dict:
             plots.append(str(path))
     return {
         "scene": exp.scene, "scenes_per_cell": exp.scenes, "seed": cfg.seed,
+        "world": scene_record(sim_cfg),  # sim.scene and its parameters
         "variants": {v: VARIANTS[v] for v in variants},
         "search_defaults": dataclasses.asdict(SearchConfig()),
         "paper_table_t_max_10000": {str(t): {"rate": r, "steps": s} for t, (r, s) in

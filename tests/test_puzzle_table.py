@@ -36,3 +36,18 @@ def test_dfs_table_rejects_bad_settings(tmp_path):
         dfs_table.run(compose_run(["experiment.variants=[fast]"]), tmp_path)
     with pytest.raises(ValueError, match="t_multi"):
         dfs_table.run(compose_run(["experiment.t_multi=[0]"]), tmp_path)
+
+
+def test_door_puzzles_are_searched_with_the_scenes_walls(tmp_path):
+    """The bottleneck's scenes carry its walls into the search, and the results name the
+    world they were drawn in (the search's own wall tests are in test_obstacles)."""
+    cfg = compose_run(["sim.scene=bottleneck", "experiment.scenes=6", "experiment.vehicles=[2]",
+                       "experiment.t_multi=[2]", "experiment.budgets=[10000]",
+                       "experiment.variants=[paper]", "experiment.workers=1",
+                       "experiment.timing_scenes=0", "experiment.plot=false"])
+    results = dfs_table.run(cfg, tmp_path)
+    assert results["world"]["scene"] == "bottleneck"
+    pose, target, walls = dfs_table.make_scenes(
+        dfs_table.sim.SimConfig(scene="bottleneck").lf(), "reset", 6, cfg.seed, 2)
+    assert all(len(w[0]) == 6 for w in walls)  # the arena's four sides and the door's two
+    assert 0 <= results["cells"][0]["rate"] <= 1
