@@ -27,7 +27,10 @@ print(MARK + json.dumps({
     "arrivals": int(infos.arrived.sum()), "crashes": int(infos.crashed.sum()),
     "start_pose": np.asarray(episode_start.pose).tolist(),
     "start_target": np.asarray(episode_start.target).tolist(),
-    "throughput": results["throughput"]}))
+    "throughput": results["throughput"],
+    "door_pose": np.asarray(door_state.pose).tolist(),
+    "door_target": np.asarray(door_state.target).tolist(),
+    "door_ranges": door_ranges.tolist()}))
 """,
     "02_local_puzzle.ipynb": """
 print(MARK + json.dumps({
@@ -95,6 +98,13 @@ def test_notebook_01_simulator(monkeypatch):
     assert (v["arrivals"], v["crashes"]) == (arrivals, crashes)
     assert crashes == 2 and arrivals > 0  # "some vehicles park, two crash"
     assert {row["n_laser"] for row in v["throughput"]} >= {0, 128}
+    # the bottleneck's lidar again, in the NumPy twin with the scene's walls
+    from mfsjax.sim.obstacles import with_obstacles
+    door_cfg = sim.SimConfig(scene="bottleneck", n_laser=32)
+    layout = sim.layouts.layout(door_cfg)
+    door = with_obstacles(sim.np_make_state(np.asarray(v["door_pose"]), np.asarray(
+        v["door_target"])), layout.segments[0][layout.segment_mask[0]])
+    np.testing.assert_allclose(v["door_ranges"], sim.np_lidar(door, door_cfg), atol=1e-4)
 
 
 @pytest.mark.slow
