@@ -29,6 +29,7 @@ from experiments.conf import ExperimentConfig, to_dataclass, train_config
 from experiments.tables import fmt, markdown_table
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
+from mfsjax.sim.layouts import scene_record
 from mfsjax.sim.timing import HF_SUBSTEPS, LF, Fidelity, episode_costs
 from mfsjax.train import check_compatible, make_trainer, plot_scores, train
 from mfsjax.validation import require_all
@@ -62,12 +63,12 @@ def _validate(exp) -> None:
     require_all("experiment", checks)
 
 
-def measure_cost(exp) -> list[dict]:
-    """The paper preset's episode cost per fidelity (`episode_costs`), with time per
-    transition (one environment step of all vehicles) and ratios over n_laser = 0 at the same
-    sub-steps."""
+def measure_cost(exp, base: SimConfig = SimConfig()) -> list[dict]:
+    """The episode cost per fidelity of `base` (`episode_costs`: its scene and vehicles), with
+    time per transition (one environment step of all vehicles) and ratios over n_laser = 0 at
+    the same sub-steps."""
     costs = episode_costs(sorted(set(exp.levels) | {0}), exp.episodes, exp.repeats,
-                          exp.numpy_episodes or None)
+                          exp.numpy_episodes or None, base)
     no_rays = next(c for c in costs if (c["n_laser"], c["substeps"]) == (0, HF_SUBSTEPS))
     rows = []
     for c in costs:
@@ -93,7 +94,7 @@ def run(cfg, run_dir: Path) -> dict:
     check_compatible(train_cfg, hf_cfg, sac_cfg)
     started = time.perf_counter()
     load = os.getloadavg()
-    cost = measure_cost(exp)
+    cost = measure_cost(exp, sim_cfg)
     cost_seconds = time.perf_counter() - started
     print(cost_table(cost))
 
@@ -124,7 +125,8 @@ def run(cfg, run_dir: Path) -> dict:
         "cost": cost, "levels": levels, "naive_at_hf": runs[0]["naive"] if runs else None,
         "protocol": {"seeds": train_cfg.seeds, "cycles": train_cfg.cycles,
                      "num_envs": train_cfg.num_envs, "n_vehicles": sim_cfg.n_vehicles,
-                     "eval_n_laser": exp.eval_n_laser, "eval_episodes": train_cfg.eval_episodes},
+                     "eval_n_laser": exp.eval_n_laser, "eval_episodes": train_cfg.eval_episodes,
+                     **scene_record(sim_cfg)},
         "paper": PAPER, "load_average_at_start": load, "cost_wall_time_s": cost_seconds,
         "wall_time_s": time.perf_counter() - started,
     }

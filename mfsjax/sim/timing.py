@@ -125,16 +125,16 @@ def unbatch(states: sim.SimState, keep_axis: bool = False) -> list[sim.SimState]
             for i in range(states.active.shape[0])]
 
 
-def episode_costs(lasers, episodes: int, repeats: int,
-                  numpy_episodes: int | None) -> list[dict]:
-    """Seconds for `episodes` naive episodes of the paper preset at E=1, per fidelity (paper
-    Fig. 9: 6.11 s at 128 rays), per fidelity of `fidelities(lasers)`: JAX's median of
+def episode_costs(lasers, episodes: int, repeats: int, numpy_episodes: int | None,
+                  base: sim.SimConfig = sim.SimConfig()) -> list[dict]:
+    """Seconds for `episodes` naive episodes of `base` (default the paper preset; its scene,
+    vehicles and range) at E=1 (paper Fig. 9: 6.11 s at 128 rays), per fidelity of
+    `fidelities(lasers)`: JAX's median of
     `repeats`, the fidelities' samples taken in turn (`interleaved_median_seconds`), and the
     NumPy twin's loop over numpy_episodes of them scaled to `episodes` (None: not timed).
     Episodes start from prepared scenes: resets are not timed."""
-    paper = sim.SimConfig()
-    levels = [paper.replace(n_laser=f.n_laser, substeps=f.substeps) for f in fidelities(lasers)]
-    starts = initial_states(paper, episodes, seed=2)
+    levels = [base.replace(n_laser=f.n_laser, substeps=f.substeps) for f in fidelities(lasers)]
+    starts = initial_states(base, episodes, seed=2)
     scenes = unbatch(starts, keep_axis=True)
     passes = [functools.partial(_episodes, make_naive_rollout(cfg, cfg.max_steps), scenes)
               for cfg in levels]
