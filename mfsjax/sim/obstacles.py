@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from mfsjax.sim.arrays import materialise
 from mfsjax.sim.state import Array, SimState
 
 
@@ -73,21 +74,24 @@ def segment_ranges(x, y, ray_x, ray_y, obstacles: Obstacles, xp=jnp):
     """(..., n, rays) distance along each ray to the nearest segment (inf where none is hit).
 
     x, y (..., n) ray origins, ray_x, ray_y (..., n, rays) unit directions. Ray p + t d meets
-    segment a + s e where t = (w x e) / (d x e) and s = (w x d) / (d x e), w = a - p.
+    segment a + s e where t = (w x e) / (d x e) and s = (w x d) / (d x e), w = a - p. The
+    hit test needs no division: t >= 0 and 0 <= s <= 1 are sign tests on the numerators
+    against d x e, and the one division is t's. The terms without d are computed once per
+    vehicle and segment.
     """
-    seg = obstacles.segments[..., None, None, :, :]  # (..., 1, 1, M, 4)
-    ax, ay = seg[..., 0], seg[..., 1]
-    ex, ey = seg[..., 2] - ax, seg[..., 3] - ay
-    wx, wy = ax - x[..., None, None], ay - y[..., None, None]
+    seg = obstacles.segments[..., None, :, :]  # (..., 1, M, 4)
+    ex, ey = seg[..., 2] - seg[..., 0], seg[..., 3] - seg[..., 1]
+    wx, wy = seg[..., 0] - x[..., None], seg[..., 1] - y[..., None]  # (..., n, M)
+    cross = wx * ey - wy * ex
+    cross = xp.where(obstacles.segment_mask[..., None, :], cross, np.nan)  # nan: never hit
+    wx, wy, ex, ey, cross = (a[..., None, :] for a in materialise((wx, wy, ex, ey, cross), xp))
     dx, dy = ray_x[..., None], ray_y[..., None]
     denom = dx * ey - dy * ex
-    parallel = xp.abs(denom) < 1e-12
-    safe = xp.where(parallel, 1.0, denom)
-    t = (wx * ey - wy * ex) / safe
-    s = (wx * dy - wy * dx) / safe
-    hit = (~parallel & (t >= 0) & (s >= 0) & (s <= 1)
-           & obstacles.segment_mask[..., None, None, :])
-    return xp.min(xp.where(hit, t, np.inf), axis=-1)
+    along = wx * dy - wy * dx  # s * denom
+    flip = xp.where(denom < 0, -1.0, 1.0)
+    size = denom * flip  # |denom|
+    hit = (cross * flip >= 0) & (along * flip >= 0) & (along * flip <= size) & (size > 1e-12)
+    return xp.min(xp.where(hit, cross / xp.where(hit, denom, 1.0), np.inf), axis=-1)
 
 
 def disc_ranges(x, y, ray_x, ray_y, obstacles: Obstacles, xp=jnp):
