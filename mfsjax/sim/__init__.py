@@ -6,6 +6,7 @@ vmap-able over environments and scan-able over time. `numpy_sim` is the host twi
 
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.dynamics import collisions, step, wrap_angle
+from mfsjax.sim.gridmap import grid_segments, load_grid
 from mfsjax.sim.laser import lidar, observe, ray_angles
 from mfsjax.sim.numpy_sim import (
     np_lidar,
@@ -15,6 +16,7 @@ from mfsjax.sim.numpy_sim import (
     np_step,
     to_numpy,
 )
+from mfsjax.sim.obstacles import Obstacles, with_obstacles
 from mfsjax.sim.policy import naive_policy, target_in_vehicle_frame
 from mfsjax.sim.scenes import (
     crossing_scene,
@@ -27,8 +29,9 @@ from mfsjax.sim.scenes import (
 from mfsjax.sim.state import SimState, StepInfo
 
 __all__ = [
-    "SimConfig", "SimState", "StepInfo", "collisions", "crossing_scene", "head_on_scene",
-    "lidar", "make_state", "naive_policy", "np_lidar", "np_make_state", "np_naive_policy",
-    "np_observe", "np_step", "observe", "place_points", "place_points_many", "ray_angles",
-    "reset", "step", "target_in_vehicle_frame", "to_numpy", "wrap_angle",
+    "Obstacles", "SimConfig", "SimState", "StepInfo", "collisions", "crossing_scene",
+    "grid_segments", "head_on_scene", "lidar", "load_grid", "make_state", "naive_policy",
+    "np_lidar", "np_make_state", "np_naive_policy", "np_observe", "np_step", "observe",
+    "place_points", "place_points_many", "ray_angles", "reset", "step",
+    "target_in_vehicle_frame", "to_numpy", "with_obstacles", "wrap_angle",
 ]
