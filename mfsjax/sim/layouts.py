@@ -78,8 +78,10 @@ def scene_key(cfg) -> tuple:
 
 SCENE_FIELDS = {  # the SimConfig fields each scene reads, beyond the vehicles and the arena
     "open": ("walls",), "obstacles": ("walls", "obstacle_density", "n_maps", "scene_seed"),
-    "grid": ("grid_size", "grid_fill", "n_maps", "scene_seed"), "bottleneck": ("door_width",),
-    "intersection": ("door_width",), "map": ("map_path",)}
+    "grid": ("grid_size", "grid_fill", "n_maps", "scene_seed"),
+    "bottleneck": ("door_width", "progress", "waypoint_lookahead"),
+    "intersection": ("door_width", "progress", "waypoint_lookahead"),
+    "map": ("map_path", "progress", "waypoint_lookahead")}
 
 
 def scene_record(cfg) -> dict:
