@@ -31,24 +31,25 @@ def save_actors(run_dir: Path, first_seed: int, actor_params, score) -> dict:
             "final_score": float(score[best])}
 
 
-def load_expert(path: str, template):
+def load_expert(path: str, template, owner: str = "MFSConfig", field: str = "expert_path"):
     """Actor parameters a previous run saved (`save_actors` writes actor.msgpack),
-    checked against `template` (this run's actor: the same network sizes)."""
+    checked against `template` (this run's actor: the same network sizes); a bad file is a
+    ConfigError naming owner.field."""
     file = Path(path)
     if not file.is_file():
-        raise ConfigError("MFSConfig", "expert_path", path, "the path of an actor saved by a "
+        raise ConfigError(owner, field, path, "the path of an actor saved by a "
                           "previous run (its run directory's actor.msgpack)")
     try:
         params = serialization.from_bytes(template, file.read_bytes())
     except Exception as error:  # msgpack or structure errors alike
-        raise ConfigError("MFSConfig", "expert_path", path,
+        raise ConfigError(owner, field, path,
                           f"an actor of this run's network; it is not one ({error})") from None
     shapes = lambda tree: {jax.tree_util.keystr(k): np.shape(x)
                            for k, x in jax.tree_util.tree_leaves_with_path(tree)}
     want, got = shapes(template), shapes(params)
     if want != got:
         differ = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))[:3]
-        raise ConfigError("MFSConfig", "expert_path", path,
+        raise ConfigError(owner, field, path,
                           "an actor of this run's network; its actor is another network "
                           "(agent.hidden?): " + ", ".join(
                               f"{k} {got.get(k)} (this run: {want.get(k)})" for k in differ))
