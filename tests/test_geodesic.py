@@ -94,3 +94,11 @@ def test_the_numpy_twin_shapes_and_observes_along_the_way_in_lockstep():
 def test_paths_need_one_fixed_map(changes, message):
     with pytest.raises(ConfigError, match=message):
         sim.SimConfig(**changes)
+
+
+def test_a_map_too_large_for_the_path_tables_is_refused(tmp_path):
+    grid = np.zeros((20, 20), np.int8)
+    grid[0] = grid[-1] = grid[:, 0] = grid[:, -1] = 1
+    np.save(tmp_path / "hall.npy", grid)
+    with pytest.raises(ConfigError, match="at most 4096 planning cells of 0.1 m .*40000"):
+        sim.SimConfig(scene="map", map_path=str(tmp_path / "hall.npy"), progress="geodesic")

@@ -6,7 +6,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from mfsjax.sim import layouts
+from mfsjax.sim import geodesic, layouts
 from mfsjax.validation import ConfigError, checker, is_real
 
 OBSERVATIONS = ("proximity", "range")
@@ -114,6 +114,12 @@ class SimConfig:
                one_map)
         _check(self.waypoint_lookahead == 0 or self.scene in ONE_MAP, "waypoint_lookahead",
                self.waypoint_lookahead, f"0 unless scene is one of {ONE_MAP} (one fixed map)")
+        if self.progress == "geodesic" or self.waypoint_lookahead > 0:
+            cells = geodesic.planning_cells(self)
+            field = "progress" if self.progress == "geodesic" else "waypoint_lookahead"
+            _check(cells <= geodesic.MAX_CELLS, field, getattr(self, field),
+                   f"a map of at most {geodesic.MAX_CELLS} planning cells of "
+                   f"{geodesic.PLAN_CELL} m (this one has {cells})")
         try:
             layouts.layout(self)
         except (layouts.SceneError, ValueError) as error:

@@ -25,6 +25,7 @@ from mfsjax.sim.obstacles import clearance, make_obstacles
 
 PLAN_CELL = 0.1  # metres
 PLANNER_MARGIN = 0.05  # metres of clearance beyond the vehicle's radius
+MAX_CELLS = 4096  # planning cells at most: the all-pairs tables hold MAX_CELLS^2 entries each
 
 
 class PathTable(NamedTuple):
@@ -38,14 +39,24 @@ class PathTable(NamedTuple):
     waypoint: np.ndarray  # (C, C) int32: the cell waypoint_lookahead along the path
 
 
+def planning_cells(cfg) -> int:
+    """How many cells the scene's planning grid has (free or not)."""
+    return len(_axis(layouts.build_layout(layouts.scene_key(cfg)), cfg.arena_half_size)) ** 2
+
+
+def _axis(scene: layouts.Layout, half: float) -> np.ndarray:
+    extent = max(half, np.abs(scene.segments[0][scene.segment_mask[0]]).max(initial=0.0))
+    return np.arange(-extent + PLAN_CELL / 2, extent, PLAN_CELL)
+
+
 @functools.cache
 def _tables(key: tuple, lookahead: float) -> PathTable:
     scene = layouts.build_layout(key)
     segments = scene.segments[0][scene.segment_mask[0]]
     discs = scene.discs[0][scene.disc_mask[0]]
-    radius, half = key[2], key[3]
-    extent = max(half, np.abs(segments).max(initial=0.0))
-    axis = np.arange(-extent + PLAN_CELL / 2, extent, PLAN_CELL)
+    radius = key[2]
+    axis = _axis(scene, key[3])
+    extent = -axis[0] + PLAN_CELL / 2
     x, y = np.meshgrid(axis, axis)
     gap = clearance(x.ravel(), y.ravel(), make_obstacles(segments, discs, np), np)
     free = (gap >= radius + PLANNER_MARGIN).reshape(x.shape)
