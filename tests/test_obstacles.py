@@ -3,6 +3,7 @@ JaxNav's convention, the scenes' spawn rules, the NumPy twin in lockstep, and ba
 
 import functools
 import math
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -180,6 +181,8 @@ SCENES = {
     "intersection": dict(scene="intersection", n_vehicles=4, door_width=1.0),
     "obstacles": dict(scene="obstacles", n_vehicles=3, n_maps=4),
     "grid": dict(scene="grid", n_vehicles=3, arena_half_size=5.5, n_maps=4),
+    "map": dict(scene="map", n_vehicles=3, arena_half_size=4.0,
+                map_path=str(Path(__file__).parent / "data" / "two_rooms.npy")),
 }
 
 
