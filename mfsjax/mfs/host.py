@@ -62,9 +62,10 @@ class Solver:
 
 
 def decide(mfs: MFS, solver: Solver | None, index: np.ndarray, puzzle: PuzzleFlags,
-           expert_horizon: int) -> tuple[Decisions, dict]:
+           expert_horizon: int) -> tuple[Decisions, dict, dict]:
     """Host side: the puzzles of the paused environments `index` (S, K) (padding: E), solved
-    (mfs) or handed to the expert, as Decisions (S, K, ...) and the chunk's counts per seed."""
+    (mfs) or handed to the expert, as Decisions (S, K, ...), the chunk's counts per seed and
+    what its last search did per seed ("searched", "lf_steps")."""
     seeds = index.shape[0]
     decided = index < mfs.num_envs
     decisions = no_decisions(mfs, index, puzzle.component.shape[-1])
