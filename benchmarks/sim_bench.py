@@ -5,7 +5,7 @@ NumPy twin and, when installed, VMAS's navigation scenario on CPU.
     python -m benchmarks.sim_bench --quick    # a small subset (seconds)
     PYTHONPATH=/tmp/bench python -m benchmarks.sim_bench --before mfsjax_old  # and an older copy
     python -m benchmarks.sim_bench --substeps 2   # our sub-steps at VMAS's count, not HF's 10
-    python -m benchmarks.sim_bench --jaxnav   # beside JaxNav: E 1024, 4096; 8, 32, 128 beams
+    python -m benchmarks.sim_bench --jaxnav   # beside JaxNav: E 1024, 4096; 8, 32, 128, 200 beams
 
 Each rollout step is naive policy -> step -> observe for every environment. JAX times warm calls
 of one jitted, vmapped, lax.scan-ned rollout, median of --repeats, with block_until_ready. JAX
@@ -23,16 +23,18 @@ simulator runs; for large E it times --numpy-envs of them and scales (its rate p
 does not depend on E). Other load on the machine slows every column: the output records the
 load average.
 With --jaxnav, ours is timed instead beside JaxNav (jaxmarl 0.2.0's `jaxmarl.environments.jaxnav`,
-if importable; else its column reads '-' with the reason): the same agents and beams, a lidar
-range of laser_range (3 m), on --jaxnav-maps, `empty` (its 11 x 11 m grid with only the border
-walls) and `default` (its constructor's map, Grid-Rand-Poly: up to 30% of the interior cells
-filled at random). Its rollout is the same jitted, vmapped lax.scan of as many steps, the
-environments split over the devices as ours, with a go-to-goal action (full speed, turn rate
-the heading error clipped to max_w) read from the carried observation, and its step returns
-every agent's observation. It runs `step_env`, not `step`: `step` computes a whole reset
-(a new map and start/goal sampling in a while_loop) every step and selects it when the episode
-ends, and ours' rollout resets nothing, so that would time a reset per step that ours does
-not pay. Finished agents (crashed, arrived, time out) keep being computed and frozen by
+if importable; else its column reads '-' with the reason, and ours runs in the open arena): the
+same agents and beams, a lidar range of laser_range (3 m), on --jaxnav-maps, `empty` (its
+11 x 11 m grid with only the border walls) and `default` (its constructor's map,
+Grid-Rand-Poly: up to 30% of the interior cells filled at random), both simulators on the same
+maps from the same starts and goals: ours reads the occupancy arrays of JaxNav's resets as
+segments (`mfsjax.interop.jaxnav`). Its rollout is the same jitted, vmapped lax.scan of as
+many steps, the environments split over the devices as ours, with a go-to-goal action (full
+speed, turn rate the heading error clipped to max_w) read from the carried observation, and its
+step returns every agent's observation. It runs `step_env`, not `step`: `step` computes a whole
+reset (a new map and start/goal sampling in a while_loop) every step and selects it when the
+episode ends, and ours' rollout resets nothing, so that would time a reset per step that ours
+does not pay. Finished agents (crashed, arrived, time out) keep being computed and frozen by
 selects in both simulators, so a step costs the same whatever is done; start states are made
 before the clock.
 Prints tables and writes JSON (default benchmarks/results/sim_bench_<case>.json, named for E
@@ -81,7 +83,7 @@ from mfsjax.sim.timing import (
 N_VEHICLES = 4
 LASER_LEVELS = (0, 8, 32, 128)
 ENV_COUNTS = (1, 64, 1024, 4096)
-JAXNAV_ENV_COUNTS, JAXNAV_LASER_LEVELS = (1024, 4096), (8, 32, 128)  # --jaxnav's defaults
+JAXNAV_ENV_COUNTS, JAXNAV_LASER_LEVELS = (1024, 4096), (8, 32, 128, 200)  # --jaxnav's defaults
 TARGET_VEHICLE_STEPS = 3_000_000  # the speed goal at E=4096, 4 vehicles, 128 rays
 TARGET_SPEEDUP = 100
 
