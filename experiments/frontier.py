@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -350,7 +351,8 @@ def main(argv=None) -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "docs")
     args = parser.parse_args(argv)
     analysis = analyse(args.results, args.reference, args.measured, args.resamples, args.draws)
-    command = "python -m experiments.frontier"
+    given = sys.argv[1:] if argv is None else argv
+    command = " ".join(["python -m experiments.frontier", *map(str, given)])
     (args.out / "results").mkdir(parents=True, exist_ok=True)
     (args.out / "results/frontier.json").write_text(json.dumps(analysis, indent=2))
     plot(analysis, args.out / "frontier.png")
