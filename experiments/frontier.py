@@ -144,6 +144,7 @@ def analyse(paths, reference: Path = REFERENCE, measured_path: Path = MEASURED,
         p["vs_tuned"] = compare(p, tuned, threshold, measured, resamples, draws)
     return {"threshold": threshold, "reference": _name(ref), "tuned": _name(tuned),
             "measured_us_per_transition": measured, "measured_untimed": untimed,
+            "measured_table": _relative(measured_path),
             "paper_model": PAPER_MODEL_NOTE,
             "points": [_record(p) for p in pts], "goal": verdict(pts, ref, tuned)}
 
@@ -281,6 +282,12 @@ def _plot_x(reach: dict, key: str) -> tuple[float, bool]:
     return (reach["total_cost"]["paper"] if key == "paper" else reach["wall_s_total"]), False
 
 
+def _relative(path: Path) -> str:
+    """A path as the repository names it (absolute outside it)."""
+    path = Path(path).resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def page(analysis: dict, command: str) -> str:
     """docs/frontier.md: what the figure shows, its table and the goal's verdict."""
     goal = analysis["goal"]
@@ -297,13 +304,13 @@ def page(analysis: dict, command: str) -> str:
         "Every training run is a point: its final HF score (mean +- std over seeds) against what "
         "it cost to reach the threshold, the 20-update SAC's final mean score "
         f"({analysis['threshold']:.1f}). Regenerate the figure, this page and "
-        f"docs/results/frontier.json with `{command}`.", "",
+        f"results/frontier.json beside it with `{command}`.", "",
         "![the frontier](frontier.png)", "",
         f"- Threshold: {analysis['reference']}'s final mean. Tuned SAC: {analysis['tuned']} "
         "(the single-fidelity sac run that reaches it at the least paper cost).",
         f"- cost=paper: {analysis['paper_model']}. A search's LF steps cost the 0-ray figure.",
         "- cost=measured: our simulator's microseconds per transition at each level "
-        "(docs/results/fidelity_cost.json, `experiment=fidelity_cost experiment.train=false`); "
+        f"({analysis['measured_table']}, `experiment=fidelity_cost experiment.train=false`); "
         + (", ".join(f"{name} {us:.1f} us" for name, us in
                      analysis["measured_us_per_transition"].items()) + "."
            if analysis["measured_us_per_transition"] else
