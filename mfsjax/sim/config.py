@@ -122,11 +122,8 @@ class SimConfig:
                    f"{geodesic.PLAN_CELL} m (this one has {cells})")
         try:
             layouts.layout(self)
-        except (layouts.SceneError, ValueError) as error:
-            field, value, allowed = (
-                (error.field, error.value, error.allowed) if isinstance(error, layouts.SceneError)
-                else ("map_path", self.map_path, str(error).split("allowed ", 1)[-1]))
-            raise ConfigError("SimConfig", field, value, allowed) from None
+        except layouts.SceneError as error:
+            raise ConfigError("SimConfig", error.field, error.value, error.allowed) from None
 
     @property
     def turning_radius(self) -> float:

@@ -114,7 +114,10 @@ def geodesic_distance(xy, target, cfg, xp=jnp):
     """(...,) length of the way from points (..., 2) to targets (..., 2) around the walls:
     each to its cell's centre, then the cells' shortest path."""
     table = path_table(cfg)
-    here, there = _cells(table, xy, xp), _cells(table, target, xp)
+    return _way(table, xy, target, _cells(table, xy, xp), _cells(table, target, xp), xp)
+
+
+def _way(table: PathTable, xy, target, here, there, xp):
     centre = xp.asarray(table.centre, xy.dtype)
     return (_norm(xy - centre[here], xp) + xp.asarray(table.distance)[here, there]
             + _norm(target - centre[there], xp))
@@ -126,5 +129,5 @@ def aim_point(xy, target, cfg, xp=jnp):
     table = path_table(cfg)
     here, there = _cells(table, xy, xp), _cells(table, target, xp)
     ahead = xp.asarray(table.centre, xy.dtype)[xp.asarray(table.waypoint)[here, there]]
-    near = geodesic_distance(xy, target, cfg, xp) <= cfg.waypoint_lookahead
+    near = _way(table, xy, target, here, there, xp) <= cfg.waypoint_lookahead
     return xp.where(near[..., None], target, ahead)

@@ -13,14 +13,22 @@ from pathlib import Path
 import numpy as np
 
 
+class GridError(ValueError):
+    """A grid or map file that is not allowed; `allowed` says what would be."""
+
+    def __init__(self, message: str, allowed: str):
+        self.allowed = allowed
+        super().__init__(f"{message}: allowed {allowed}")
+
+
 def check_grid(grid, name: str = "grid") -> np.ndarray:
     """The grid as an int8 array; ValueError naming `name` unless it is 2-D and 0/1."""
     array = np.asarray(grid)
     if array.ndim != 2 or min(array.shape, default=0) < 1:
-        raise ValueError(f"{name} has shape {array.shape}: allowed a 2-D array (rows, columns)")
+        raise GridError(f"{name} has shape {array.shape}", "a 2-D array (rows, columns)")
     if not np.isin(array, (0, 1)).all():
-        raise ValueError(f"{name} holds values {np.unique(array)[:6].tolist()}: allowed 0 (free) "
-                         f"and 1 (wall)")
+        raise GridError(f"{name} holds values {np.unique(array)[:6].tolist()}", "0 (free) "
+                         "and 1 (wall)")
     return array.astype(np.int8)
 
 
@@ -61,8 +69,8 @@ def load_grid(path: str | Path) -> np.ndarray:
     """
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"map_path={str(path)!r} is invalid: allowed an existing .npy or .png "
-                         f"file")
+        raise GridError(f"map_path={str(path)!r} is invalid", "an existing .npy or .png "
+                         "file")
     if path.suffix == ".npy":
         return check_grid(np.load(path), "map_path")
     if path.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"):
@@ -74,4 +82,4 @@ def load_grid(path: str | Path) -> np.ndarray:
         if pixels.max() > 1:
             pixels = pixels / 255.0
         return (pixels[::-1] < 0.5).astype(np.int8)
-    raise ValueError(f"map_path={str(path)!r} is invalid: allowed a .npy or .png file")
+    raise GridError(f"map_path={str(path)!r} is invalid", "a .npy or .png file")

@@ -18,12 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from mfsjax.sim.gridmap import grid_segments, load_grid
+from mfsjax.sim.gridmap import GridError, grid_segments, load_grid
 from mfsjax.sim.obstacles import clearance, make_obstacles
 
 SCENES = ("open", "obstacles", "grid", "bottleneck", "intersection", "map")
 SPAWN_POINTS = 1024  # spawn points kept per map and region
 MAX_TRIES = 20  # random maps drawn per map kept, before the setting is called impossible
+REGION_COUNTS = {"one": 1, "halves": 2, "arms": 4}  # regions of each kind of layout
 
 
 class SceneError(ValueError):
@@ -49,7 +50,7 @@ class Layout:
 
     @property
     def n_regions(self) -> int:
-        return {"one": 1, "halves": 2, "arms": 4}[self.regions]
+        return REGION_COUNTS[self.regions]
 
 
 def partner(region, n_regions: int):
@@ -107,7 +108,10 @@ def build_layout(key: tuple) -> Layout:
         setting["bounds"] = (grid_size / 2, grid_size / 2)
     if scene in ("bottleneck", "intersection", "map"):
         if scene == "map":
-            grid = load_grid(map_path)
+            try:
+                grid = load_grid(map_path)
+            except GridError as error:
+                raise SceneError("map_path", map_path, error.allowed) from None
             (segments, discs), solid = _grid_map(grid), _in_grid_walls(grid)
             setting["bounds"] = (grid.shape[1] / 2, grid.shape[0] / 2)
             field, value = "map_path", map_path
@@ -194,7 +198,7 @@ def _spawn_points(segments, discs, solid, regions: str, setting: dict, rng):
                for sx in (-1, 1) for sy in (-1, 1)]
     # a spawn stays in its point's region wherever the jitter moves it
     region = np.where(np.all([c == region for c in corners], axis=0), region, -1)
-    n_regions = {"one": 1, "halves": 2, "arms": 4}[regions]
+    n_regions = REGION_COUNTS[regions]
     slots = np.arange(n) % n_regions
     spawn = []
     for g in range(n_regions):
