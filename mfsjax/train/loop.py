@@ -392,7 +392,14 @@ def _checkpoint_due(train_cfg: TrainConfig, epoch: int, last_epoch: int) -> bool
 
 
 def _progress_bar(enabled: bool, train_cfg: TrainConfig, start_epoch: int):
-    from tqdm.auto import tqdm
+    """tqdm's notebook widget where ipywidgets can draw it (tqdm.auto warns and falls back to
+    text without it), the text bar elsewhere."""
+    import importlib.util
+
+    if importlib.util.find_spec("ipywidgets") is not None:
+        from tqdm.auto import tqdm
+    else:
+        from tqdm import tqdm
     return tqdm(total=train_cfg.cycles, initial=start_epoch * train_cfg.eval_every,
                 unit="cycle", desc=f"{train_cfg.method} x{train_cfg.seeds}", disable=not enabled,
                 dynamic_ncols=True)
