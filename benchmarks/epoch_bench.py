@@ -8,8 +8,8 @@ acts with the actor and runs its 20 updates; 100 steps of E environments per cyc
 seed. Contenders, interleaved round by round, each timed over one epoch of --cycles cycles
 after a warm-up epoch that compiles:
 
-- loop: `train`'s host loop of cycles built from the trainer's pieces (`rollout_chunk`, the
-  non-finite-action check, `cycle_metrics`, `store_chunk`, `update_k`, the non-finite-update
+- loop: `train`'s host loop of cycles built from the trainer's pieces (`rollout_cycle`, the
+  non-finite-action check, `cycle_metrics`, `store_cycle`, `update_k`, the non-finite-update
   check: two host waits a cycle);
 - epoch: the sac `Explorer.run_epoch` that `train` now runs (one compiled lax.scan over the
   epoch's cycles, flags read once per epoch);
@@ -37,7 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import case_path, envs_part, write_report
+from benchmarks.report import case_path, envs_part, write_report
+from mfsjax.train import RunSpec
 
 
 def bench_configs(pkg: str, num_envs: int, cycles: int):
@@ -54,17 +55,17 @@ def loop_epoch(pkg: str, num_envs: int, cycles: int):
     """An epoch of `cycles` cycles of pkg's trainer pieces in train's host loop."""
     train = importlib.import_module(f"{pkg}.train")
     train_cfg, sim_cfg, sac_cfg = bench_configs(pkg, num_envs, cycles)
-    trainer = train.make_trainer(train_cfg, sim_cfg, sac_cfg)
+    trainer = train.make_trainer(RunSpec(train_cfg, sim_cfg, sac_cfg))
     state = {"carry": trainer.init(train.seed_keys(train_cfg)), "cycle": 0}
     acting = jnp.asarray(False)
 
     def epoch() -> None:
         carry = state["carry"]
         for _ in range(cycles):
-            carry, chunk = trainer.rollout_chunk(carry, acting)
+            carry, chunk = trainer.rollout_cycle(carry, acting)
             train.raise_if_nonfinite_actions(chunk, state["cycle"])
             trainer.cycle_metrics(chunk)
-            carry = trainer.store_chunk(carry, chunk)
+            carry = trainer.store_cycle(carry, chunk)
             carry, metrics = trainer.update_k(carry)
             train.raise_if_nonfinite_updates(metrics, state["cycle"])
             state["cycle"] += 1
@@ -78,8 +79,8 @@ def device_epoch(num_envs: int, cycles: int):
     from mfsjax.tally import Tally
 
     train_cfg, sim_cfg, sac_cfg = bench_configs("mfsjax", num_envs, cycles)
-    trainer = train.make_trainer(train_cfg, sim_cfg, sac_cfg)
-    explorer = train.EXPLORERS["sac"](trainer, train_cfg, sim_cfg, None, sac_cfg)
+    trainer = train.make_trainer(RunSpec(train_cfg, sim_cfg, sac_cfg))
+    explorer = trainer.spec.method.explorer(trainer, trainer.spec)
     state = {"carry": trainer.init(train.seed_keys(train_cfg)), "tally": Tally.zeros(1),
              "cycle": 0}
 

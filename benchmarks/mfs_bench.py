@@ -58,9 +58,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import case_path, envs_part, git_commit, number_part, write_report
+from benchmarks.report import case_path, envs_part, git_commit, number_part, write_report
 from mfsjax import mfs
-from mfsjax.train import TrainConfig
+from mfsjax.train import RunSpec, TrainConfig
 
 TARGET_RATIOS = {1: 1.1, 1024: 1.2}  # mfs / sac per cycle at most, by E (others: 1.2)
 
@@ -102,20 +102,20 @@ def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
         if method == "sac" and epoch_cycles:  # the run's length changes nothing in its pieces
             run = {"eval_every": epoch_cycles, "cycles": run_cycles or epoch_cycles}
         train_cfg = pkg_train.TrainConfig(method=method, num_envs=num_envs, **run)
-        trainer = pkg_train.make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
+        trainer = pkg_train.make_trainer(RunSpec(train_cfg, sim_cfg, sac_cfg, mfs_cfg))
         solver = pkg_mfs.Solver(sim_cfg, mfs_cfg) if method == "mfs" else None
-        stores = getattr(trainer.mfs, "finish_stored", None) is not None
+        stores = getattr(trainer.exploration, "finish_stored", None) is not None
 
         def cycle(carry, c, timings, trainer=trainer, solver=solver, stores=stores):
             tally = zeros(1)
-            if trainer.mfs is None:
-                carry, chunk = trainer.rollout_chunk(carry, acting)
+            if trainer.exploration is None:
+                carry, chunk = trainer.rollout_cycle(carry, acting)
             else:
                 carry, chunk, tally = pkg_mfs.run_cycle(
-                    trainer.mfs, solver, carry, c, acting, None, tally, timings,
+                    trainer.exploration, solver, carry, c, acting, None, tally, timings,
                     **({"store": True} if stores else {}))
             if not stores:
-                carry = trainer.store_chunk(carry, chunk)
+                carry = trainer.store_cycle(carry, chunk)
             trainer.cycle_metrics(chunk)
             carry, _ = trainer.update_k(carry)
             jax.block_until_ready(carry)
@@ -130,12 +130,12 @@ def cycle_runners(num_envs: int, mfs_options: dict, actor: Path | None = None,
                 # placed like the trainer's carry, or the first cycle compiles again for it
                 carry = trainer.shard(carry.replace(
                     agent=carry.agent.replace(actor_params=params)))
-            return carry if trainer.mfs is None else pkg_mfs.compile_transfers(trainer.mfs,
-                                                                              carry)
+            return carry if trainer.exploration is None else pkg_mfs.compile_transfers(
+                trainer.exploration, carry)
 
         runners[prefix + ("sac_loop" if method == "sac" else method)] = (init, cycle, solver, 1)
         if method == "sac" and epoch_cycles:
-            explorer = pkg_train.EXPLORERS["sac"](trainer, train_cfg, sim_cfg, mfs_cfg, sac_cfg)
+            explorer = trainer.spec.method.explorer(trainer, trainer.spec)
 
             def epoch(carry, c, timings, explorer=explorer):
                 carry, tally, outputs = explorer.run_epoch(carry, zeros(1))

@@ -27,10 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import write_report
+from benchmarks.report import write_report
 from mfsjax.sac import SACConfig, Transition, buffer_add, buffer_init, make_sac
 from mfsjax.sim import SimConfig
-from mfsjax.train import TrainConfig, make_trainer, seed_keys
+from mfsjax.train import RunSpec, TrainConfig, make_trainer, seed_keys
 
 OBS_DIM, ACTION_DIM, BATCH, K = 130, 2, 256, 20
 NETWORKS = (((128, 128), True), ((256, 256), True), ((256, 256), False))
@@ -136,13 +136,13 @@ def bench_cycles(rounds: int, seconds: float) -> list[dict]:
     rows = []
     for num_envs in ENV_COUNTS:
         train_cfg = TrainConfig(num_envs=num_envs)
-        trainer = make_trainer(train_cfg, sim_cfg, SACConfig())
+        trainer = make_trainer(RunSpec(train_cfg, sim_cfg, SACConfig()))
         state = {"carry": trainer.init(seed_keys(train_cfg))}
         policy = jnp.asarray(False)
 
         def cycle():
-            carry, chunk = trainer.rollout_chunk(state["carry"], policy)
-            carry = trainer.store_chunk(carry, chunk)
+            carry, chunk = trainer.rollout_cycle(state["carry"], policy)
+            carry = trainer.store_cycle(carry, chunk)
             state["carry"], _ = trainer.update_k(carry)
             jax.block_until_ready(state["carry"])
         cycle()

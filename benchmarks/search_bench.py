@@ -9,7 +9,7 @@ the generator search it replaced and the one-by-one `solve`, in one run.
     python -m benchmarks.search_bench --puzzles /tmp/p1024.npz --options mfs --before mfsjax_old
 
 Puzzles are every crash of `--cycles` mfs cycles of the paper preset with E environments and
-a fresh actor (`experiments.crash_puzzles.capture`, the puzzles MFS searches while training;
+a fresh actor (`mfsjax.puzzle_capture.capture`, the puzzles MFS searches while training;
 E = 256 for one cycle gives ~1,500, mostly of 2 vehicles). Each is searched at t_multi 2,
 t_max 100 under the default options (the paper's), the authors' (n_actions 3, drop_undo) and
 `MFSConfig`'s (`mfsjax.mfs.MFS_SEARCH`: drop_undo, prune_visited), the other vehicles absent or
@@ -17,8 +17,8 @@ frozen (fixed obstacles). Engines, interleaved within each
 round so other load on the machine hurts them alike (the per-chunk ones take turns at every
 chunk):
 
-- solve_many: the vectorised frontier (`mfsjax.puzzle.frontier`) over the whole set;
-- generators: `search._solve_generators` over the whole set, the lockstep generator search
+- solve_many: the vectorised frontier (`mfsjax.puzzle.vector_dfs`) over the whole set;
+- generators: `search.solve_generators` over the whole set, the lockstep generator search
   that was solve_many before the frontier (record=True's path now);
 - solve alone: `solve` per puzzle on the first `--alone` puzzles;
 - with the capture's chunk batches (the solve calls of the rollout, ~165 puzzles each at
@@ -45,11 +45,11 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.sim_bench import case_path, git_commit, write_report
-from experiments.tables import markdown_table
+from benchmarks.report import case_path, git_commit, write_report
 from mfsjax.mfs import MFS_SEARCH
-from mfsjax.puzzle.search import SearchConfig, _parse, _solve_generators, solve, solve_many
+from mfsjax.puzzle.search import SearchConfig, parse_puzzle, solve, solve_generators, solve_many
 from mfsjax.sim import SimConfig
+from mfsjax.tables import markdown_table
 
 OPTIONS = {"default": {}, "authors": {"n_actions": 3, "drop_undo": True},
            "mfs": {f.name: getattr(MFS_SEARCH, f.name) for f in dataclasses.fields(MFS_SEARCH)
@@ -79,9 +79,9 @@ def load_puzzles(path: Path) -> tuple[list, dict]:
 def capture_puzzles(num_envs: int, cycles: int, seed: int) -> tuple[list, list[int]]:
     """-> [(pose, target, others)] and the sizes of the batches the rollout's chunks handed
     to the solver, in order."""
-    from experiments import crash_puzzles  # the trainer, only when capturing
+    from mfsjax.puzzle_capture import capture  # the trainer, only when capturing
 
-    batches = crash_puzzles.capture(SimConfig(), "", num_envs, cycles, seed)
+    batches = capture(SimConfig(), "", num_envs, cycles, seed)
     return ([(p.pose, p.target, np.reshape(p.others, (-1, 2))) for batch in batches
              for p in batch], [len(batch) for batch in batches])
 
@@ -101,7 +101,7 @@ def engines(tasks: list, options: dict, batches: list[int], alone: int,
     cuts = np.cumsum([0] + list(batches))
     chunks = [tasks[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
     frontier = lambda part: solve_many(part, lf, T_MULTI, T_MAX, **options)
-    generators = lambda part: _solve_generators([_parse(i, t) for i, t in enumerate(part)],
+    generators = lambda part: solve_generators([parse_puzzle(i, t) for i, t in enumerate(part)],
                                                 lf, search)
     runs = {"solve_many": (len(tasks), lambda: frontier(tasks)),
             "generators": (len(tasks), lambda: generators(tasks)),

@@ -48,11 +48,8 @@ import contextlib
 import dataclasses
 import functools
 import importlib
-import json
 import os
 import platform
-import re
-import subprocess
 import sys
 import warnings
 from collections.abc import Callable
@@ -62,7 +59,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from experiments.tables import fmt, markdown_table
+from benchmarks.report import case_path, envs_part, git_commit, write_report
 from mfsjax import sim
 from mfsjax.devices import env_sharding, split_envs, use_cpu_cores
 from mfsjax.sim.timing import (
@@ -79,6 +76,7 @@ from mfsjax.sim.timing import (
     numpy_episode,
     unbatch,
 )
+from mfsjax.tables import fmt, markdown_table
 
 N_VEHICLES = 4
 LASER_LEVELS = (0, 8, 32, 128)
@@ -250,6 +248,9 @@ class JaxNavRow(NamedTuple):
     jaxnav_vehicle_steps_per_s: float | None
     ours_over_jaxnav: float | None
     jax_devices: int
+    # ours on the same maps and starts with no rays at all: what a free lidar would give
+    no_rays_vehicle_steps_per_s: float | None = None
+    no_rays_over_jaxnav: float | None = None
 
 
 def jax_run_on_jaxnav_maps(n_laser: int, map_name: str, n_envs: int, steps: int,
@@ -270,14 +271,16 @@ def jaxnav_row(n_laser: int, map_name: str, n_envs: int, args) -> JaxNavRow:
     cfg = bench_config(Fidelity(n_laser, args.substeps), matched_obs=args.matched_obs)
     runs = [jax_run(cfg, n_envs, args.steps)]
     if args.jaxnav_ok:
+        blind = cfg.replace(n_laser=0)
         runs = [jax_run_on_jaxnav_maps(n_laser, map_name, n_envs, args.steps, cfg),
-                jaxnav_run(n_laser, map_name, n_envs, args.steps, cfg)]
+                jaxnav_run(n_laser, map_name, n_envs, args.steps, cfg),
+                jax_run_on_jaxnav_maps(n_laser, map_name, n_envs, args.steps, blind)]
     ours, *theirs = [vehicle_rates(cfg.n_vehicles, t, n_envs, args.steps)[0]
                      for t in interleaved_median_seconds(runs, args.repeats)]
-    jaxnav = theirs[0] if theirs else None
+    jaxnav, no_rays = theirs if theirs else (None, None)
+    ratio = lambda rate: None if jaxnav is None else rate / jaxnav
     return JaxNavRow(map_name, n_laser, args.substeps, n_envs, args.steps, ours, jaxnav,
-                     None if jaxnav is None else ours / jaxnav,
-                     env_sharding(n_envs).mesh.size)
+                     ratio(ours), env_sharding(n_envs).mesh.size, no_rays, ratio(no_rays))
 
 
 class Row(NamedTuple):
@@ -344,43 +347,6 @@ def cost_ratios(rows: list[Row]) -> list[dict]:
                             "over_lf": us / lf if lf else None,
                             "over_no_rays": us / no_rays if no_rays else None})
     return out
-
-
-def git_commit() -> str | None:
-    """The short commit of the code a benchmark times (read at its start: others may commit
-    while it runs); None outside a git checkout."""
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
-RESULTS = Path(__file__).parent / "results"
-
-
-def case_path(benchmark: str, parts: list[str]) -> Path:
-    """benchmarks/results/<benchmark>_<part>_....json: a benchmark's default report, named for
-    the case it measures (E and each setting that changes what is timed; not the commit, which
-    the report records), so that a later run of the same case replaces the file."""
-    return RESULTS / ("_".join([benchmark, *(part for part in parts if part)]) + ".json")
-
-
-def envs_part(envs) -> str:
-    """e1_e1024 for E = 1 and 1024."""
-    return "_".join(f"e{e}" for e in envs)
-
-
-def number_part(x: float) -> str:
-    """200 for 200.0, 11.513, 1e9 for 1e9."""
-    return re.sub(r"e\+?0*(\d)", r"e\1", f"{x:g}")
-
-
-def write_report(path: Path, report: dict) -> None:
-    """A benchmark's JSON report at path (its folder made), and a line saying where."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=1, default=str))
-    print(f"\nwrote {path}")
 
 
 def throughput_table(rows: list[Row]) -> str:
@@ -550,11 +516,11 @@ def load_line(meta: dict) -> str:
 
 def jaxnav_table(rows: list[JaxNavRow]) -> str:
     header = ["map", "rays", "E", "jax devices", "ours veh-steps/s", "jaxnav veh-steps/s",
-              "ours/jaxnav"]
+              "ours/jaxnav", "ours, no rays / jaxnav"]
     return markdown_table(header, [
         [r.map, str(r.n_laser), str(r.n_envs), str(r.jax_devices),
          fmt(r.jax_vehicle_steps_per_s), fmt(r.jaxnav_vehicle_steps_per_s),
-         fmt(r.ours_over_jaxnav, ".1f")] for r in rows])
+         fmt(r.ours_over_jaxnav, ".1f"), fmt(r.no_rays_over_jaxnav, ".1f")] for r in rows])
 
 
 def report(results: dict) -> str:
@@ -630,7 +596,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--jaxnav-maps", nargs="+", choices=JAXNAV_MAPS, default=list(JAXNAV_MAPS),
                         help="JaxNav's maps: empty (border walls only), default (its own)")
     parser.add_argument("--out", type=Path, default=None,
-                        help="default benchmarks/results/sim_bench_<case>.json (case_path)")
+                        help="default benchmarks/results/sim_bench_<case>.json (report.case_path)")
     return parser
 
 

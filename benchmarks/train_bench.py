@@ -14,8 +14,8 @@ environments (100 * E * 6 transitions stored), then 20 SAC updates of batch 256.
   cycles is one compiled call (`Explorer.run_epoch`: rollouts of the actor's own actions,
   storing, the updates, the metrics), its non-finite checks read once, blocked until ready.
   The evaluation that ends each of train's epochs is left out (sbx has none here).
-- mfsjax loop: the same cycles as a host loop of the trainer's pieces, `rollout_chunk`, the
-  non-finite-action check, `cycle_metrics`, `store_chunk`, `update_k`, the non-finite-update
+- mfsjax loop: the same cycles as a host loop of the trainer's pieces, `rollout_cycle`, the
+  non-finite-action check, `cycle_metrics`, `store_cycle`, `update_k`, the non-finite-update
   check, each cycle blocked until ready: slower than the epoch by a host wait per cycle, and
   timed in two parts (below).
 - VMAS + sbx: VMAS's "navigation" scenario (n_agents 6, n_lidar_rays 128, lidar_range 3,
@@ -58,12 +58,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.sim_bench import case_path, envs_part, git_commit, markdown_table, write_report
+from benchmarks.report import case_path, envs_part, git_commit, write_report
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
+from mfsjax.tables import markdown_table
 from mfsjax.tally import Tally
 from mfsjax.train import (
-    EXPLORERS,
+    RunSpec,
     TrainConfig,
     make_trainer,
     raise_if_nonfinite_actions,
@@ -86,8 +87,8 @@ def ours_epoch(num_envs: int, sim_cfg: SimConfig, sac_cfg: SACConfig,
     train_cfg = train_cfg.replace(method="sac", num_envs=num_envs, cycles=cycles,
                                   eval_every=cycles)
     sac_cfg = sac_cfg.replace(warmup_steps=0)
-    trainer = make_trainer(train_cfg, sim_cfg, sac_cfg)
-    explorer = EXPLORERS["sac"](trainer, train_cfg, sim_cfg, None, sac_cfg)
+    trainer = make_trainer(RunSpec(train_cfg, sim_cfg, sac_cfg))
+    explorer = trainer.spec.method.explorer(trainer, trainer.spec)
     state = {"carry": trainer.init(seed_keys(train_cfg)), "tally": Tally.zeros(1), "cycle": 0}
 
     def epoch(split: dict) -> None:
@@ -103,17 +104,17 @@ def ours_cycle(num_envs: int, sim_cfg: SimConfig, sac_cfg: SACConfig,
     """mfsjax's trainer at E environments; the returned cycle(split) runs one training cycle
     (adding its rollout and rest seconds to split) and blocks."""
     train_cfg = train_cfg.replace(method="sac", num_envs=num_envs)
-    trainer = make_trainer(train_cfg, sim_cfg, sac_cfg)
+    trainer = make_trainer(RunSpec(train_cfg, sim_cfg, sac_cfg))
     state = {"carry": trainer.init(seed_keys(train_cfg)), "cycle": 0}
     acting = jnp.asarray(False)  # the actor's own actions (past the warm-up)
 
     def cycle(split: dict) -> None:
         started = time.perf_counter()
-        carry, chunk = trainer.rollout_chunk(state["carry"], acting)
+        carry, chunk = trainer.rollout_cycle(state["carry"], acting)
         raise_if_nonfinite_actions(chunk, state["cycle"])  # a host sync, as in train
         rolled = time.perf_counter()
         jax.block_until_ready(trainer.cycle_metrics(chunk))
-        carry = trainer.store_chunk(carry, chunk)
+        carry = trainer.store_cycle(carry, chunk)
         carry, metrics = trainer.update_k(carry)
         raise_if_nonfinite_updates(metrics, state["cycle"])
         jax.block_until_ready(carry)

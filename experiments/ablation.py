@@ -6,7 +6,7 @@ A row per run and method: final score, the HF samples saved at each fraction of 
 score (simulated, and stored, with 95% bootstrap intervals), LF samples (ours and counted as
 the authors' code does), puzzles found / gated out / solved, and the evaluation's reaches
 and crashes per vehicle-episode. The savings are recomputed from each results.json
-(`experiments.data_cost.resummarise`), so the table is the runs' own. --plot draws each run's
+(`mfsjax.savings.resummarise`), so the table is the runs' own. --plot draws each run's
 non-sac mean score against its mean HF samples simulated, beside the first run's sac.
 """
 
@@ -16,9 +16,9 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.data_cost import check_arguments, resummarise
-from experiments.tables import markdown_table
 from mfsjax.fidelity import COST_MODELS
+from mfsjax.savings import check_arguments, label_score_axes, resummarise
+from mfsjax.tables import markdown_table
 
 
 def rows(path: Path, fractions, resamples: int, cost: str | None = None) -> list[list[str]]:
@@ -60,14 +60,6 @@ def plot(paths: list[Path], out: Path) -> None:
                     color="black" if method == "sac" else None)
     label_score_axes(ax)
     fig.savefig(out, dpi=120)
-
-
-def label_score_axes(ax, title: str | None = None) -> None:
-    """The axes of a score against HF samples plot: labels, legend and grid."""
-    ax.set(title=title, xlabel="HF samples simulated (mean over seeds)",
-           ylabel="evaluation score (mean over seeds)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
 
 
 def main(argv=None) -> None:

@@ -2,7 +2,8 @@
 
 Each experiment is a module `experiments/<name>.py` with a dataclass `Config` (a subclass of
 ExperimentConfig whose `name` is the module's) and `run(cfg, run_dir) -> dict`. Adding one is
-adding its name to EXPERIMENTS.
+adding its name to EXPERIMENTS. A module may run several (`CONFIGS`: name -> Config, each
+`name` in EXPERIMENTS mapping to the module): `compare` is `data_cost` at a small size.
 
 Top-level fields shared by the training experiments: `method`, `seed` (the first seed),
 `seeds` (how many are trained together in one process), `resume`, `overwrite`, `logger`
@@ -38,8 +39,9 @@ from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig
 
-EXPERIMENTS = ("demo", "train", "dfs_table", "fidelity_cost", "data_cost", "compare",
-               "crash_puzzles")
+EXPERIMENTS = {"demo": "demo", "train": "train", "dfs_table": "dfs_table",  # name -> module
+               "fidelity_cost": "fidelity_cost", "data_cost": "data_cost",
+               "compare": "data_cost", "crash_puzzles": "crash_puzzles"}
 MFS_PRESETS = {
     "paper": {"search_decay": 0.0, "search": {"drop_undo": False, "prune_visited": False}},
     "authors": {"search_decay": 11.513, "search_window": "start", "failed_search": "retry",
@@ -123,9 +125,15 @@ def register() -> ConfigStore:
         cs.store(group="fidelity", name=name, node={"train": {"fidelity": levels}},
                  package="_global_")
     for name in EXPERIMENTS:
-        module = importlib.import_module(f"experiments.{name}")
-        cs.store(group="experiment", name=name, node=module.Config)
+        module = experiment_module(name)
+        cs.store(group="experiment", name=name,
+                 node=getattr(module, "CONFIGS", {name: module.Config})[name])
     return cs
+
+
+def experiment_module(name: str):
+    """The module that runs experiment `name` (its `run`)."""
+    return importlib.import_module(f"experiments.{EXPERIMENTS[name]}")
 
 
 def to_dataclass(cls, node: DictConfig):

@@ -18,19 +18,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.conf import ExperimentConfig, to_dataclass
-from experiments.tables import markdown_table
-from mfsjax import mfs
-from mfsjax.actors import load_expert
 from mfsjax.puzzle import solve_many
-from mfsjax.sac import SACConfig
+from mfsjax.puzzle_capture import capture
 from mfsjax.sim import SimConfig
-from mfsjax.tally import Tally
-from mfsjax.train import TrainConfig, make_trainer, seed_keys
+from mfsjax.tables import markdown_table
 from mfsjax.validation import require
 
 OPTIONS = {f"{n} actions{', drop_undo' if undo else ''}{', prune_visited' if visited else ''}":
@@ -46,44 +40,6 @@ class Config(ExperimentConfig):
     cycles: int = 2  # rollout cycles captured per actor
     t_max: int = 100
     repeats: int = 3  # timings per option set (the best is reported)
-
-
-class RecordingSolver(mfs.Solver):
-    """A Solver that keeps every batch of puzzles it is given, in order."""
-
-    def __init__(self, sim_cfg: SimConfig, mfs_cfg: mfs.MFSConfig):
-        super().__init__(sim_cfg, mfs_cfg)
-        self.batches = []
-
-    def solve(self, puzzles) -> list:
-        self.batches.append(list(puzzles))
-        return super().solve(puzzles)
-
-
-def capture(sim_cfg: SimConfig, actor: str, num_envs: int, cycles: int, seed: int) -> list:
-    """The puzzles of `cycles` mfs cycles of E environments under `actor` (every crash
-    searched with the paper's search, so the rollout is the one MFS trains on), as the
-    batches the rollout's chunks handed to the solver."""
-    mfs_cfg = mfs.MFSConfig(search_decay=0.0)
-    sac_cfg = SACConfig(buffer_size=max(100_000, sim_cfg.max_steps * num_envs
-                                        * sim_cfg.n_vehicles))
-    train_cfg = TrainConfig(method="mfs", seed=seed, num_envs=num_envs,
-                            steps_per_cycle=sim_cfg.max_steps)
-    trainer = make_trainer(train_cfg, sim_cfg, sac_cfg, mfs_cfg=mfs_cfg)
-    carry = trainer.init(seed_keys(train_cfg))
-    if actor:
-        one = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
-        params = jax.tree.map(lambda x: x[None], load_expert(actor, one))
-        carry = carry.replace(agent=carry.agent.replace(actor_params=params))
-    solver = RecordingSolver(sim_cfg, mfs_cfg)
-    tally = Tally.zeros(1)
-    try:
-        for cycle in range(cycles):
-            carry, _, tally = mfs.run_cycle(trainer.mfs, solver, carry, cycle,
-                                            jnp.asarray(False), None, tally)
-    finally:
-        solver.close()
-    return solver.batches
 
 
 def measure(puzzles: list, sim_cfg: SimConfig, options: dict, frozen: bool, t_max: int,

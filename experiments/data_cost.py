@@ -13,7 +13,8 @@ seeds of both methods with replacement (the threshold recomputed from the resamp
 a resample in which the method never reaches the threshold has saving -inf, so a low bound
 of None means "does not reach it in at least 2.5% of resamples". The same is reported for the
 score without the shaping term, and for the score with stored instead of simulated HF samples
-(whole epochs: what the paper's "reduce the training process by 23.0%" counts).
+(whole epochs: what the paper's "reduce the training process by 23.0%" counts). The savings
+and their intervals are `mfsjax.savings`'.
 
 `python -m experiments.run experiment=data_cost` runs the paper's protocol; `experiment.seeds`,
 `experiment.cycles` and `experiment.methods` shrink it (they replace the top-level `seeds`,
@@ -24,32 +25,27 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from experiments.conf import ExperimentConfig, run_logger, to_dataclass, train_config
-from experiments.tables import markdown_table
-from mfsjax.fidelity import COST_MODELS, PAPER_MODEL_NOTE, data_cost, level_costs, level_name
+from mfsjax.fidelity import PAPER_MODEL_NOTE
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
+from mfsjax.savings import PAPER, check_arguments, measured_costs, resummarise, savings
 from mfsjax.sim import SimConfig
 from mfsjax.sim.layouts import scene_record
-from mfsjax.train import METHODS, check_compatible, plot_scores, train
+from mfsjax.tables import markdown_table
+from mfsjax.train import RunSpec, plot_scores, train
 from mfsjax.validation import require_all
 
-PAPER = {"sac_final_score": 224.3, "saving": {1.0: 0.230, 0.9: 0.221}, "threshold_90": 201.9,
-         "lf_samples": 1936.0, "hf_samples": 100_000, "lf_cost_share_ratio36": 5.4e-4}
+METHODS = ("sac", "mfs", "expert")  # Figure 10's, in training order (expert needs mfs's actor)
 PRINTED_KINDS = ("score", "score, stored samples", "score, cost=paper")
-MEASURED = Path(__file__).resolve().parents[1] / "docs/results/fidelity_cost.json"
-SAVING_KINDS = {  # kind -> (the score in a run's results, the HF count: simulated or stored)
-    "score": ("scores", "hf_samples_by_seed"),
-    "score_unshaped": ("scores_unshaped", "hf_samples_by_seed"),
-    "score, stored samples": ("scores", "stored_by_seed"),  # epochs, as the paper counts
-}
+
 
 
 @dataclass
@@ -62,6 +58,44 @@ class Config(ExperimentConfig):
     resamples: int = 10_000  # bootstrap resamples of the seeds
     confidence: float = 0.95
     plot: bool = True
+
+
+@dataclass
+class CompareConfig(Config):
+    """`experiment=compare`, the main job: this experiment at a size that learns quickly on a
+    CPU (3 vehicles, 8 rays in an 8-wide observation block, 40-step episodes, 4 environments,
+    100 updates per cycle, 2 seeds, 80 cycles). Its fields replace the run's `sim`, `train`
+    and `agent` settings of the same meaning."""
+
+    name: str = "compare"
+    methods: list[str] = field(default_factory=lambda: ["sac", "mfs"])
+    seeds: int = 2
+    cycles: int = 80
+    resamples: int = 2000
+    n_vehicles: int = 3
+    n_laser: int = 8  # also the observation's laser block width
+    max_steps: int = 40  # the episode, and so the cycle
+    num_envs: int = 4
+    updates_per_cycle: int = 100
+    eval_every: int = 5
+    eval_episodes: int = 10
+    batch_size: int = 128
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+
+
+CONFIGS = {"data_cost": Config, "compare": CompareConfig}  # the runner's experiments here
+
+
+def _small(cfg):
+    """The run's settings with compare's sizes in place of sim's, train's and agent's."""
+    exp = cfg.experiment
+    return OmegaConf.merge(cfg, {
+        "sim": {"n_vehicles": exp.n_vehicles, "n_laser": exp.n_laser,
+                "obs_laser_dim": max(exp.n_laser, 1), "max_steps": exp.max_steps},
+        "train": {"steps_per_cycle": exp.max_steps, "num_envs": exp.num_envs,
+                  "updates_per_cycle": exp.updates_per_cycle, "eval_every": exp.eval_every,
+                  "eval_episodes": exp.eval_episodes},
+        "agent": {"batch_size": exp.batch_size, "hidden": list(exp.hidden)}})
 
 
 def _validate(exp) -> None:
@@ -79,62 +113,9 @@ def _validate(exp) -> None:
     require_all("experiment", checks)
 
 
-def hf_to_reach(scores, hf, threshold):
-    """HF samples (mean over seeds) at the first epoch whose mean score over seeds reaches the
-    threshold, inf where none does. scores, hf: (epochs, ..., seeds); threshold: (...)."""
-    curve = np.mean(scores, axis=-1)  # (epochs, ...)
-    reached = curve >= threshold
-    first = np.argmax(reached, axis=0)
-    at_first = np.take_along_axis(np.mean(hf, axis=-1), first[None], axis=0)[0]
-    return np.where(reached.any(axis=0), at_first, np.inf)
-
-
-def saving(sac_scores, sac_hf, scores, hf, fraction, threshold=None):
-    """1 - HF samples the method needs / SAC needs to reach fraction x SAC's final mean score
-    (or a fixed `threshold` score): -inf where the method never reaches it, nan where SAC does
-    not (a negative final score with fraction < 1). Arrays (epochs, ..., seeds); any other
-    count of the same shape (a data cost) may stand for the HF samples."""
-    if threshold is None:
-        threshold = fraction * np.mean(np.asarray(sac_scores)[-1], axis=-1)
-    hf_sac = hf_to_reach(sac_scores, sac_hf, threshold)
-    with np.errstate(invalid="ignore"):
-        ratio = hf_to_reach(scores, hf, threshold) / hf_sac
-    return np.where(np.isfinite(hf_sac), 1.0 - ratio, np.nan)
-
-
-def bootstrap_saving(sac_scores, sac_hf, scores, hf, fraction: float, resamples: int,
-                     confidence: float = 0.95, seed: int = 0, threshold=None) -> dict:
-    """The saving at `fraction` (or at a fixed `threshold` score) and its percentile interval
-    over seed resamples (of those in which SAC reaches the threshold); None stands for -inf
-    (not reached) or undefined.
-
-    sac_scores, sac_hf: (epochs, seeds_sac); scores, hf: (epochs, seeds) of the method.
-    """
-    sac_scores, sac_hf, scores, hf = (np.asarray(a, float) for a in (sac_scores, sac_hf,
-                                                                     scores, hf))
-    rng = np.random.default_rng(seed)
-    i = rng.integers(sac_scores.shape[1], size=(resamples, sac_scores.shape[1]))
-    j = rng.integers(scores.shape[1], size=(resamples, scores.shape[1]))
-    samples = saving(sac_scores[:, i], sac_hf[:, i], scores[:, j], hf[:, j], fraction,
-                     threshold)
-    defined = ~np.isnan(samples)
-    tail = (1 - confidence) / 2
-    low, high = (np.quantile(samples[defined], [tail, 1 - tail], method="inverted_cdf")
-                 if defined.any() else (np.nan, np.nan))
-    finite = lambda x: float(x) if math.isfinite(x) else None
-    fixed = threshold
-    threshold = fraction * sac_scores[-1].mean() if fixed is None else fixed
-    return {"fraction": fraction, "threshold": float(threshold),
-            "hf_sac": finite(hf_to_reach(sac_scores, sac_hf, threshold)),
-            "hf_method": finite(hf_to_reach(scores, hf, threshold)),
-            "saving": finite(saving(sac_scores, sac_hf, scores, hf, fraction, fixed)),
-            "low": finite(low), "high": finite(high),
-            "reached_fraction": float(np.isfinite(samples[defined]).mean()) if defined.any()
-            else None, "defined_fraction": float(defined.mean()), "resamples": resamples,
-            "confidence": confidence}
-
-
 def run(cfg, run_dir: Path) -> dict:
+    if cfg.experiment.name == "compare":
+        cfg = _small(cfg)
     exp = cfg.experiment
     _validate(exp)
     sim_cfg = to_dataclass(SimConfig, cfg.sim)
@@ -142,7 +123,7 @@ def run(cfg, run_dir: Path) -> dict:
     mfs_cfg = to_dataclass(MFSConfig, cfg.mfs)
     base = train_config(cfg).replace(seeds=exp.seeds, cycles=exp.cycles)
     for method in {{"expert": "mfs"}.get(m, m) for m in exp.methods}:  # expert's file: later
-        check_compatible(base.replace(method=method), sim_cfg, sac_cfg, mfs_cfg)
+        RunSpec(base.replace(method=method), sim_cfg, sac_cfg, mfs_cfg)
     started = time.perf_counter()
     runs = {}
     for method in [m for m in METHODS if m in exp.methods]:
@@ -150,9 +131,9 @@ def run(cfg, run_dir: Path) -> dict:
         if method == "expert":  # the paper's expert: the mfs seed with the best final score
             method_cfg = mfs_cfg.replace(expert_path=runs["mfs"]["actor"]["path"])
         with run_logger(cfg, run_dir, method) as logger:
-            runs[method], _ = train(base.replace(method=method), sim_cfg, sac_cfg,
-                                    run_dir=run_dir / method, mfs_cfg=method_cfg,
-                                    resume=cfg.resume, logger=logger)
+            spec = RunSpec(base.replace(method=method), sim_cfg, sac_cfg, method_cfg)
+            runs[method], _ = train(spec, run_dir=run_dir / method, resume=cfg.resume,
+                                    logger=logger)
         runs[method]["hf_samples_by_seed"] = per_seed_hf(run_dir / method)
     results = summarise(runs, exp, sim_cfg, base)
     results["wall_time_s"] = time.perf_counter() - started
@@ -211,77 +192,6 @@ def summarise(runs: dict, exp, sim_cfg: SimConfig, base) -> dict:
                          "empty_buffer_at_switch": base.empty_buffer_at_switch,
                          **scene_record(sim_cfg)},
             "paper": {**PAPER, "saving": {str(k): v for k, v in PAPER["saving"].items()}}}
-
-
-def measured_costs(path: Path = MEASURED) -> dict[str, float] | None:
-    """level -> our simulator's microseconds per transition (fidelity_cost's cost part, as
-    committed), for cost=measured; None where no such file is."""
-    if not path.exists():
-        return None
-    rows = json.loads(path.read_text())["cost"]
-    return {level_name(r["n_laser"], r["substeps"]): r["jax_us_per_transition"] for r in rows}
-
-
-def cost_models(measured, levels=()) -> tuple[str, ...]:
-    """The cost models that can be computed: measured only where its table has every one of
-    `levels` (a run at an untimed level keeps its results, without the measured model)."""
-    covered = measured is not None and all(level in measured for level in levels)
-    return tuple(m for m in COST_MODELS if m != "measured" or covered)
-
-
-def samples_by_level(run: dict, n_laser: int) -> tuple[dict, str]:
-    """A method's (epochs, seeds) samples by level and its HF level's name; a run from before
-    fidelity levels simulated its HF samples at n_laser x 10 (and its LF steps are not kept by
-    epoch: they are left out)."""
-    hf_level = run.get("hf_level", level_name(n_laser, 10))
-    by_level = run.get("samples_by_level") or {
-        hf_level: run.get("hf_samples_by_seed", run.get("hf_samples_by_epoch"))}
-    return {name: np.asarray(v, float) for name, v in by_level.items()}, hf_level
-
-
-def cost_by_epoch(run: dict, n_laser: int, model: str, measured=None) -> np.ndarray:
-    """(epochs, seeds) a method's cumulative data cost under `model` (`mfsjax.fidelity`), in
-    HF-sample equivalents."""
-    by_level, hf_level = samples_by_level(run, n_laser)
-    return data_cost(by_level, level_costs(model, by_level, hf_level, measured))
-
-
-def savings(runs: dict, per_epoch: int, fractions, resamples: int, confidence: float,
-            n_laser: int = 128, measured=None) -> dict:
-    """method -> kind -> [bootstrap_saving vs sac at each fraction] for every method but sac
-    (empty without sac). runs: method -> scores, scores_unshaped, hf_samples_by_seed and
-    epochs, per epoch (and seed); per_epoch: HF samples stored per epoch. The kinds are
-    SAVING_KINDS' and the data cost under each cost model ("score, cost=paper"; n_laser: the
-    HF level's rays, measured: `measured_costs`)."""
-    if "sac" not in runs:
-        return {}
-    stored = lambda run: np.outer(run["epochs"], np.ones(np.shape(run["scores"])[1])) * per_epoch
-    models = cost_models(measured, {level for run in runs.values()
-                                    for level in samples_by_level(run, n_laser)[0]})
-    counted = {m: {**run, "stored_by_seed": stored(run),
-                   **{f"cost={model}": cost_by_epoch(run, n_laser, model, measured)
-                      for model in models}}
-               for m, run in runs.items()}
-    kinds = {**SAVING_KINDS, **{f"score, cost={model}": ("scores", f"cost={model}")
-                                for model in models}}
-    sac = counted["sac"]
-    return {method: {kind: [bootstrap_saving(sac[key], sac[hf], run[key], run[hf], f, resamples,
-                                             confidence) for f in fractions]
-                     for kind, (key, hf) in kinds.items()}
-            for method, run in counted.items() if method != "sac"}
-
-
-def resummarise(results: dict, fractions, resamples: int = 10_000,
-                confidence: float = 0.95) -> dict:
-    """A data_cost results.json with its savings recomputed at other fractions (no training)."""
-    p = results["protocol"]
-    runs = {m: {**r, "hf_samples_by_seed": r["hf_samples_by_epoch"]}
-            for m, r in results["methods"].items()}
-    per_epoch = p["eval_every"] * p["steps_per_cycle"] * p["num_envs"]
-    measured = measured_costs()
-    return {**results, "savings": savings(runs, per_epoch, fractions, resamples, confidence,
-                                          p["n_laser"], measured),
-            "cost_models": {"paper": PAPER_MODEL_NOTE, "measured_us_per_transition": measured}}
 
 
 def _final(value):
@@ -375,17 +285,6 @@ def combine(results: dict, other: dict) -> dict:
     methods = {**other["methods"], **results["methods"]}
     order = [m for m in METHODS if m in methods]
     return {**results, "methods": {m: methods[m] for m in order}}
-
-
-def check_arguments(parser: argparse.ArgumentParser, paths, fractions) -> None:
-    """Exit with the parser's one-line error on a results path that is not a file or a
-    fraction outside (0, 1] (the commands that read data_cost results share these)."""
-    for path in paths:
-        if path is not None and not path.is_file():
-            parser.error(f"{path} is invalid: allowed a data_cost run's results.json")
-    bad = [f for f in fractions if not 0 < f <= 1]
-    if bad:
-        parser.error(f"--fractions {bad} is invalid: allowed numbers in (0, 1]")
 
 
 def main(argv=None) -> None:

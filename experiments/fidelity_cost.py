@@ -26,12 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from experiments.conf import ExperimentConfig, to_dataclass, train_config
-from experiments.tables import fmt, markdown_table
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.sim.layouts import scene_record
 from mfsjax.sim.timing import HF_SUBSTEPS, LF, Fidelity, episode_costs
-from mfsjax.train import check_compatible, make_trainer, plot_scores, train
+from mfsjax.tables import fmt, markdown_table
+from mfsjax.train import RunSpec, make_trainer, plot_scores, train
 from mfsjax.validation import require_all
 
 PAPER = {"seconds_128": 6.11, "over_no_rays": {0: 1.0, 8: 36 / 7, 128: 36.0}}
@@ -91,18 +91,19 @@ def run(cfg, run_dir: Path) -> dict:
     sac_cfg = to_dataclass(SACConfig, cfg.agent)
     train_cfg = train_config(cfg).replace(method="sac", seeds=exp.seeds, cycles=exp.cycles)
     hf_cfg = sim_cfg.replace(n_laser=exp.eval_n_laser)
-    check_compatible(train_cfg, hf_cfg, sac_cfg)
+    RunSpec(train_cfg, hf_cfg, sac_cfg)
     started = time.perf_counter()
     load = os.getloadavg()
     cost = measure_cost(exp, sim_cfg)
     cost_seconds = time.perf_counter() - started
     print(cost_table(cost))
 
-    hf_trainer = make_trainer(train_cfg, hf_cfg, sac_cfg)
+    hf_trainer = make_trainer(RunSpec(train_cfg, hf_cfg, sac_cfg))
     levels, runs = [], []
     for n_laser in exp.levels if exp.train else []:
         level_cfg = sim_cfg.replace(n_laser=n_laser)
-        result, carry = train(train_cfg, level_cfg, sac_cfg, run_dir=run_dir / f"n_laser_{n_laser}",
+        result, carry = train(RunSpec(train_cfg, level_cfg, sac_cfg),
+                              run_dir=run_dir / f"n_laser_{n_laser}",
                               trainer=hf_trainer if level_cfg == hf_cfg else None)
         at_hf = hf_trainer.evaluate(carry.agent.actor_params, False)
         score = np.asarray(at_hf.score).mean(axis=1)  # (S,)

@@ -10,8 +10,8 @@ docs/results/frontier.json. The threshold is the 20-update SAC's final mean scor
 model) at the first epoch whose mean score over seeds reaches it, in HF-sample equivalents.
 The tuned SAC is whichever single-fidelity sac run reaches it at the least paper cost. Each
 run is compared with the 20-update SAC and with the tuned one: the saving 1 - cost / cost_ref,
-its 95% bootstrap interval over seeds (`experiments.data_cost.bootstrap_saving`) and its
-one-sided permutation p (`experiments.significance.permutation_test`), at that fixed
+its 95% bootstrap interval over seeds (`mfsjax.savings.bootstrap_saving`) and its
+one-sided permutation p (`mfsjax.savings.permutation_test`), at that fixed
 threshold. The second panel is wall-clock seconds to the threshold, simulation and learning
 together, on the machine each run's provenance names; runs whose results.json has no
 per-epoch wall time (the older ones) are read as spending it evenly over their epochs.
@@ -27,17 +27,17 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.data_cost import (
+from mfsjax.fidelity import COST_MODELS, PAPER_MODEL_NOTE, data_cost, level_costs, level_name
+from mfsjax.savings import (
     MEASURED,
     bootstrap_saving,
     cost_models,
     hf_to_reach,
     measured_costs,
+    permutation_test,
     samples_by_level,
 )
-from experiments.significance import permutation_test
-from experiments.tables import markdown_table
-from mfsjax.fidelity import COST_MODELS, PAPER_MODEL_NOTE, data_cost, level_costs, level_name
+from mfsjax.tables import markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "docs/results/sac.json"  # the 20-update SAC: the threshold and the yardstick

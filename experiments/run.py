@@ -15,7 +15,6 @@ backend probing), which would otherwise bury the tables.
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import logging
 import re
@@ -30,10 +29,10 @@ from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
-from experiments.conf import register
+from experiments.conf import experiment_module, register
 from mfsjax.loggers import LoggerUnavailable, check_kind
-from mfsjax.rundir import RunDirError, RunLock, claim, write_atomic
-from mfsjax.stopping import Stopped, StopSignals
+from mfsjax.rundir import RunDirError, hold, write_atomic
+from mfsjax.stopping import Stopped
 from mfsjax.validation import ConfigError
 
 register()
@@ -70,14 +69,11 @@ def quiet_console() -> None:
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     quiet_console()
-    module = importlib.import_module(f"experiments.{cfg.experiment.name}")
+    module = experiment_module(cfg.experiment.name)
     with contextlib.redirect_stdout(_LogLines(sys.stdout)):
         try:
             check_kind(cfg.logger)
-            with RunLock(run_dir), StopSignals():  # Ctrl-C before training: one line too
-                removed = claim(run_dir, cfg.resume, cfg.overwrite)
-                if removed:
-                    print(f"overwrite=true: removed {', '.join(removed)} from {run_dir}")
+            with hold(run_dir, cfg.resume, cfg.overwrite):  # Ctrl-C before training: one line
                 write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
                 results = module.run(cfg, run_dir)
                 write_atomic(run_dir / "results.json", json.dumps(results, indent=2))

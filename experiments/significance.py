@@ -7,7 +7,8 @@ labels over the pooled seeds (keeping both group sizes) and count how often the 
 least the observed one. That share is the one-sided p-value, with the +1 correction so that
 it is never 0. The placebo splits SAC's own seeds into two disjoint groups of a run's size
 and reports the savings SAC "makes" against itself. The seeds are pooled over the runs given,
-with repeated runs dropped. This is the yardstick's noise floor.
+with repeated runs dropped. This is the yardstick's noise floor. Both tests are
+`mfsjax.savings`' (`permutation_test`, `placebo`); this command pools and prints them.
 
     python -m experiments.significance docs/results/authors16.json docs/results/authors.json \
         --fractions 1 0.9 0.75 0.5 0.25 --out docs/results/significance.json
@@ -20,82 +21,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from experiments.ablation import label_score_axes
-from experiments.data_cost import PAPER, check_arguments, cost_by_epoch, measured_costs, saving
-from experiments.tables import markdown_table
 from mfsjax.fidelity import COST_MODELS
-
-CHUNK = 2000  # permutations evaluated together: (epochs, CHUNK, seeds) arrays
-
-
-def _finite(x) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def _savings(scores, hf, groups_a, groups_b, fraction: float, threshold=None) -> np.ndarray:
-    """The saving of group b against group a (as sac) for each row of seed indices."""
-    parts = [saving(scores[:, groups_a[k:k + CHUNK]], hf[:, groups_a[k:k + CHUNK]],
-                    scores[:, groups_b[k:k + CHUNK]], hf[:, groups_b[k:k + CHUNK]], fraction,
-                    threshold)
-             for k in range(0, len(groups_a), CHUNK)]
-    samples = np.concatenate(parts)
-    return samples[~np.isnan(samples)]  # drop draws whose "sac" never reaches the threshold
-
-
-def _shuffles(draws: int, seeds: int, seed: int) -> np.ndarray:
-    """(draws, seeds): a random order of the seed indices per draw."""
-    return np.argsort(np.random.default_rng(seed).random((draws, seeds)), axis=1)
-
-
-def _null_range(samples: np.ndarray, confidence: float) -> tuple[float | None, float | None]:
-    tail = (1 - confidence) / 2
-    low, high = np.quantile(samples, [tail, 1 - tail], method="inverted_cdf")
-    return _finite(low), _finite(high)
-
-
-def permutation_test(sac_scores, sac_hf, scores, hf, fraction: float, draws: int = 10_000,
-                     confidence: float = 0.95, seed: int = 0, threshold=None) -> dict:
-    """The saving at `fraction` (or at a fixed `threshold` score), its one-sided permutation
-    p-value and the central range of the savings under shuffled labels. Arrays (epochs,
-    seeds); the groups may differ in size."""
-    sac_scores, sac_hf, scores, hf = (np.asarray(a, float) for a in (sac_scores, sac_hf,
-                                                                     scores, hf))
-    n_sac = sac_scores.shape[1]
-    pooled_scores = np.concatenate([sac_scores, scores], axis=1)
-    pooled_hf = np.concatenate([sac_hf, hf], axis=1)
-    order = _shuffles(draws, pooled_scores.shape[1], seed)
-    null = _savings(pooled_scores, pooled_hf, order[:, :n_sac], order[:, n_sac:], fraction,
-                    threshold)
-    observed = float(saving(sac_scores, sac_hf, scores, hf, fraction, threshold))
-    low, high = _null_range(null, confidence)
-    return {"fraction": fraction, "saving": _finite(observed),
-            "p_value": float((1 + np.sum(null >= observed)) / (1 + len(null))),
-            "null_low": low, "null_high": high, "draws": len(null)}
-
-
-def placebo(scores, hf, group: int, fraction: float, draws: int = 10_000,
-            confidence: float = 0.95, at_least: float = PAPER["saving"][1.0],
-            seed: int = 0) -> dict:
-    """SAC against itself: the saving of one random group of `group` seeds against another,
-    disjoint one, both drawn from scores, hf (epochs, seeds); its median, central range and
-    the share of draws that save at least `at_least`."""
-    scores, hf = np.asarray(scores, float), np.asarray(hf, float)
-    if not 1 <= group <= scores.shape[1] // 2:
-        raise ValueError(f"group {group} is invalid: allowed 1 to {scores.shape[1] // 2} "
-                         f"(two disjoint groups of the {scores.shape[1]} pooled seeds)")
-    order = _shuffles(draws, scores.shape[1], seed)
-    null = _savings(scores, hf, order[:, :group], order[:, group:2 * group], fraction)
-    low, high = _null_range(null, confidence)
-    return {"fraction": fraction, "group": group,
-            "median": _finite(np.quantile(null, 0.5, method="inverted_cdf")),
-            "low": low, "high": high, "at_least": at_least,
-            "share_at_least": float(np.mean(null >= at_least)), "draws": len(null)}
+from mfsjax.savings import (
+    check_arguments,
+    cost_by_epoch,
+    label_score_axes,
+    measured_costs,
+    permutation_test,
+    placebo,
+)
+from mfsjax.tables import markdown_table
 
 
 def pool(runs: list[dict]) -> dict:
@@ -143,7 +83,7 @@ def analyse(named_runs: dict[str, dict], fractions, draws: int, group: int | Non
 
 def with_cost(results: dict, model: str) -> dict:
     """A data_cost results dict whose HF samples by epoch are each method's data cost under
-    `model` (`experiments.data_cost.cost_by_epoch`), so that every test here reads the cost."""
+    `model` (`mfsjax.savings.cost_by_epoch`), so that every test here reads the cost."""
     n_laser, measured = results["protocol"]["n_laser"], measured_costs()
     return {**results, "methods": {
         method: {**m, "hf_samples_by_epoch": cost_by_epoch(m, n_laser, model, measured).tolist()}

@@ -16,7 +16,7 @@ from experiments.conf import ExperimentConfig, run_logger, to_dataclass, train_c
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
-from mfsjax.train import check_compatible, plot_scores, train
+from mfsjax.train import RunSpec, plot_scores, train
 
 
 @dataclass
@@ -30,10 +30,10 @@ def run(cfg, run_dir: Path) -> dict:
     sac_cfg = to_dataclass(SACConfig, cfg.agent)
     train_cfg = train_config(cfg)
     mfs_cfg = to_dataclass(MFSConfig, cfg.mfs)
-    check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
+    RunSpec(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
     with run_logger(cfg, run_dir, train_cfg.method) as logger:
-        results, _ = train(train_cfg, sim_cfg, sac_cfg, run_dir=run_dir, resume=cfg.resume,
-                           mfs_cfg=mfs_cfg, logger=logger)
+        results, _ = train(RunSpec(train_cfg, sim_cfg, sac_cfg, mfs_cfg), run_dir=run_dir,
+                           resume=cfg.resume, logger=logger)
     if cfg.experiment.plot:
         plot_scores([results], run_dir / "scores.png",
                     title=f"{train_cfg.method}, {sim_cfg.n_vehicles} vehicles, "

@@ -2,7 +2,7 @@
 
 `make_logger(kind, run_dir, config, name)` builds one `Logger` for one training run (one
 method); `train(..., logger=...)` calls its `log(record, step)` after each epoch with the
-epoch's metrics.jsonl record (`mfsjax.train.reporting._epoch_record`) and step = the epoch's
+epoch's metrics.jsonl record (`mfsjax.train.reporting.epoch_record`) and step = the epoch's
 training cycles, and whoever made the logger closes it. What is logged is `scalars(record)`:
 the record's numbers, nested dicts flattened (`samples_by_level/128x10`), and each per-seed
 list as its mean over seeds, once: a list whose mean the record already holds (`score` beside

@@ -1,7 +1,7 @@
 """What the trainer and every method's exploration share: the run's state (`TrainCarry`), what
-a rollout saw (`Trajectory`), the acting policy's parameters (`ExploreParams`), the interface
-each method's exploration implements for the training loop (`Explorer`), and the plain
-rollout of a policy that method sac explores with and the evaluation runs.
+a rollout saw (`Trajectory`), the acting policy's parameters (`ExploreParams`), how a
+trajectory goes into the replay buffer (`store_seed`), and the plain rollout of a policy that
+method sac explores with and the evaluation runs.
 
 The acting policy is any `policy(params, obs, env_state, key) -> action`.
 """
@@ -17,7 +17,7 @@ from flax import struct
 
 from mfsjax import sim
 from mfsjax.env import EnvState, NavigationEnv
-from mfsjax.sac import SAC, AgentState, ReplayBuffer, Transition
+from mfsjax.sac import SAC, AgentState, ReplayBuffer, Transition, buffer_add
 
 Array = Any
 SEED_AXIS = "seed"  # the vmap axis of the trainer's seeds (named: a rollout's reset condition)
@@ -67,53 +67,11 @@ class ExploreParams(NamedTuple):
     uniform: Array  # () bool: warm-up, act uniformly at random
 
 
-class Explorer(NamedTuple):
-    """A method's exploration as the training loop uses it (sac, mfs and expert each build
-    one): init() before a run's first cycle (the expert loads its actor), run_cycle(carry,
-    cycle, uniform, tally) -> (carry, Trajectory (S, T, E, ...), tally) rolls out training
-    cycle `cycle` (uniform: () bool, the warm-up's random actions; tally: a
-    `mfsjax.tally.Tally` the cycle's counts are added to), close() after the last cycle
-    (a search pool's processes end).
-
-    run_epoch, where the method's whole epoch runs on the device (sac; None where the cycles
-    need the host, as mfs's searches do): run_epoch(carry, tally) -> (carry, tally,
-    EpochOutputs) runs an epoch's cycles, each rolled out, stored and updated, as one compiled
-    call without a host wait between them.
-
-    stores: run_cycle has put the cycle's transitions in the replay buffer itself (in the
-    compiled call that ends the cycle, so they are never copied out first), and its
-    Trajectory leaves out what only storing needs (transitions.obs and next_obs, sim: None)."""
-
-    init: Callable[[], None]
-    run_cycle: Callable
-    close: Callable[[], None]
-    run_epoch: Callable | None = None
-    stores: bool = False
-
-
-class EpochOutputs(NamedTuple):
-    """What a device epoch of C cycles reports to the host (leading (C, S) axes)."""
-
-    finite: Array  # (C, S) bool: the cycle's actions were finite (else it was not stored)
-    cycle_metrics: Any  # the trainer's CycleMetrics (C, S)
-    warm: Array  # (C,) bool: the cycle ran its updates (the warm-up was over)
-    update_metrics: Any  # UpdateMetrics (C, S, K), meaningful where warm; None without updates
-
-
-def sac_explorer(rollout_cycle: Callable, hf_per_cycle: int,
-                 epoch: Callable | None = None, cycles: int = 1) -> Explorer:
-    """Method sac: rollout_cycle(carry, uniform) -> (carry, Trajectory) is the whole cycle,
-    hf_per_cycle HF samples (steps per cycle x environments) each; epoch(carry) -> (carry,
-    EpochOutputs), when given, runs an epoch of `cycles` cycles on the device."""
-    def run_cycle(carry, cycle, uniform, tally):
-        carry, trajectory = rollout_cycle(carry, uniform)
-        return carry, trajectory, tally.add(hf_samples=hf_per_cycle)
-
-    def run_epoch(carry, tally):
-        carry, outputs = epoch(carry)
-        return carry, tally.add(hf_samples=hf_per_cycle * cycles), outputs
-    return Explorer(init=lambda: None, run_cycle=run_cycle, close=lambda: None,
-                    run_epoch=None if epoch is None else run_epoch)
+def store_seed(carry: TrainCarry, trajectory: Trajectory) -> TrainCarry:
+    """One seed's trajectory's per-vehicle transitions appended to its replay buffer; none of
+    them when an action was not finite (trajectory.finite)."""
+    rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), trajectory.transitions)
+    return carry.replace(buffer=buffer_add(carry.buffer, rows, valid=trajectory.finite))
 
 
 def explore_policy(sac: SAC) -> Callable:

@@ -7,11 +7,16 @@ the runs given an explicit `hydra.run.dir`, which is how scripts and Slurm jobs 
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import shutil
 import socket
+import sys
+from collections.abc import Iterator
 from pathlib import Path
+
+from mfsjax.stopping import StopSignals
 
 LOCK = ".lock"
 # what makes a directory a run's: its records, checkpoints and the loggers' folders (a new run
@@ -69,11 +74,31 @@ def claim(run_dir: Path, resume: bool, overwrite: bool) -> list[str]:
     return [path.name for path in found]
 
 
+@contextlib.contextmanager
+def hold(run_dir: Path, resume: bool = False, overwrite: bool = False) -> Iterator[StopSignals]:
+    """Own run_dir for one run, the one place that does so: its lock (a killed run's taken over,
+    with a one-line note), the `claim` (resume, overwrite: what was removed is noted), and
+    SIGTERM / SIGINT as one-line stops -> that `StopSignals`. Entered again in the process that
+    holds it (the runner, then `train` in the same directory) it claims nothing again; its
+    StopSignals nest, the outer one's handlers back on exit."""
+    lock = RunLock(run_dir)
+    with lock:
+        if not lock.reentered:
+            if lock.taken_over:
+                print(f"took over {lock.path} from process {lock.taken_over}, which is gone",
+                      file=sys.stderr, flush=True)
+            removed = claim(run_dir, resume, overwrite)
+            if removed:
+                print(f"overwrite=true: removed {', '.join(removed)} from {run_dir}",
+                      file=sys.stderr, flush=True)
+        with StopSignals() as stop:
+            yield stop
+
+
 class RunLock:
     """An exclusive lock on run_dir/.lock held while a run writes there (fcntl.flock: the
     kernel drops it when the process dies, so a killed run's lock is taken over). Entering it
-    again in the process that holds it (the runner, then `train` in the same directory) is
-    allowed."""
+    again in the process that holds it is allowed (`reentered`)."""
 
     _held: dict[Path, int] = {}  # lock path -> how many times this process entered it
 
@@ -81,10 +106,12 @@ class RunLock:
         self.path = (Path(run_dir) / LOCK).absolute()
         self._file = None
         self.taken_over: str | None = None  # "pid@host" of a run that died holding the lock
+        self.reentered = False  # this process held it already
 
     def __enter__(self) -> RunLock:
         if self.path in RunLock._held:
             RunLock._held[self.path] += 1
+            self.reentered = True
             return self
         self.path.parent.mkdir(parents=True, exist_ok=True)
         file = open(self.path, "a+")

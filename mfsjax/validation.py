@@ -3,7 +3,7 @@
 A config checks its fields in `__post_init__` with `require`; a bad value raises
 `ConfigError`, a ValueError whose message names the owner, the field, the value and what is
 allowed, e.g. `SimConfig.n_laser=-1 is invalid: allowed >= 0`. Settings valid alone but not
-together (`mfsjax.train.check_compatible`) raise it too. The runner prints that message as
+together (`mfsjax.train.RunSpec`) raise it too. The runner prints that message as
 one line and exits with status 2, before anything compiles.
 """
 

@@ -38,3 +38,20 @@ def test_a_missing_or_foreign_actor_names_the_field(tmp_path):
     other = save_actors(tmp_path, 0, params, [1.0])["path"]
     with pytest.raises(ConfigError, match="experiment.actor=.* another network"):
         demo.run(compose_demo([*SMALL, f"experiment.actor={other}"]), tmp_path)
+
+
+def test_respawn_drives_the_environments_task(tmp_path):
+    """experiment.respawn=true: arrived vehicles get new targets, so one can arrive again; a
+    small GIF without rays is written."""
+    open_scene = ["sim.n_vehicles=2", "sim.n_laser=8", "experiment.steps=60",
+                  "experiment.gif=false"]
+    parked = demo.run(compose_demo(open_scene), tmp_path)
+    moving = demo.run(compose_demo([*open_scene, "experiment.respawn=true"]), tmp_path)
+    assert parked["respawn"] is False and parked["arrivals"] <= 2
+    assert moving["respawn"] is True and moving["arrivals"] > 2
+    small = demo.run(compose_demo(["sim.n_vehicles=2", "sim.n_laser=8", "experiment.steps=3",
+                                   "experiment.respawn=true", "experiment.dpi=20",
+                                   "experiment.rays=false"]), tmp_path)
+    assert small["gif"].endswith("episode.gif")
+    with pytest.raises(ConfigError, match="experiment.dpi=0 is invalid"):
+        demo.run(compose_demo([*SMALL, "experiment.dpi=0"]), tmp_path)

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mfsjax.train import RunSpec
+
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,28 +61,29 @@ def worker(out: Path) -> None:
     for label, devices in meshes.items():
         for updates in (0, mfs_train.updates_per_cycle):
             cfg = mfs_train.replace(updates_per_cycle=updates)
-            trainer = make_trainer(cfg, sim_cfg, sac_cfg, devices=devices, mfs_cfg=mfs_cfg)
-            results, carry = train(cfg, sim_cfg, sac_cfg, progress=False, trainer=trainer,
-                                   mfs_cfg=mfs_cfg)
+            trainer = make_trainer(RunSpec(cfg, sim_cfg, sac_cfg, mfs_cfg), devices=devices)
+            results, carry = train(RunSpec(cfg, sim_cfg, sac_cfg, mfs_cfg), progress=False,
+                                   trainer=trainer)
             results["explore_shards"] = [(x.shape, x.sharding.shard_shape(x.shape)) for x in (
                 carry.explore.paused, carry.explore.episodes.obs, carry.explore.hf_steps)]
             save(f"mfs_{updates}_{label}", results, carry)
-    sac = {label: make_trainer(sac_train, sim_cfg, sac_cfg, devices=devices)
+    sac = {label: make_trainer(RunSpec(sac_train, sim_cfg, sac_cfg), devices=devices)
            for label, devices in meshes.items()}
     for label in meshes:
-        save(f"sac_{label}", *train(sac_train, sim_cfg, sac_cfg, progress=False,
-                                    trainer=sac[label]))
+        save(f"sac_{label}",
+             *train(RunSpec(sac_train, sim_cfg, sac_cfg), progress=False, trainer=sac[label]))
     for first, then in (("4", "1"), ("1", "4"), ("4", "4")):  # half on one, the rest on another
         run_dir = out / f"run_{first}_{then}"
-        save(f"sac_{first}_half", *train(sac_train, sim_cfg, sac_cfg, run_dir=run_dir,
-                                         stop_after=1, progress=False, trainer=sac[first]))
+        save(f"sac_{first}_half",
+             *train(RunSpec(sac_train, sim_cfg, sac_cfg), run_dir=run_dir, stop_after=1,
+                    progress=False, trainer=sac[first]))
         # resumed with nothing left to train: the restored carry itself
-        save(f"sac_{first}_restored_on_{then}", *train(
-            sac_train, sim_cfg, sac_cfg, run_dir=run_dir, resume=True, stop_after=1,
-            progress=False, trainer=sac[then]))
-        save(f"sac_{first}_then_{then}", *train(sac_train, sim_cfg, sac_cfg, run_dir=run_dir,
-                                                resume=True, progress=False,
-                                                trainer=sac[then]))
+        save(f"sac_{first}_restored_on_{then}",
+             *train(RunSpec(sac_train, sim_cfg, sac_cfg), run_dir=run_dir, resume=True,
+                    stop_after=1, progress=False, trainer=sac[then]))
+        save(f"sac_{first}_then_{then}",
+             *train(RunSpec(sac_train, sim_cfg, sac_cfg), run_dir=run_dir, resume=True,
+                    progress=False, trainer=sac[then]))
 
 
 @pytest.fixture(scope="module")

@@ -21,6 +21,7 @@ from hydra import compose, initialize
 
 from experiments import data_cost, run as runner
 from experiments.conf import register
+from mfsjax import savings
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["sim.n_vehicles=2", "sim.n_laser=8", "sim.max_steps=10", "agent.hidden=[16]",
@@ -108,7 +109,7 @@ def test_data_cost_resummarised_from_its_results_json(runs, capsys):
     at others (the command line prints them)."""
     results, run_dir, _ = runs["data_cost"]
     saved = json.loads((run_dir / "results.json").read_text())
-    again = data_cost.resummarise(saved, [1.0, 0.9], resamples=50)
+    again = savings.resummarise(saved, [1.0, 0.9], resamples=50)
     assert again["savings"] == results["savings"]
     data_cost.main([str(run_dir / "results.json"), "--fractions", "0.5", "--resamples", "50"])
     rows = [line for line in capsys.readouterr().out.splitlines() if " 50% " in line]
@@ -195,8 +196,8 @@ def test_bootstrap_of_identical_seeds_is_the_known_saving():
     reaches 90 at epoch 10, its first >= 90): savings 20% and 30%, with no spread."""
     sac = np.linspace(0, 100, EPOCHS)  # 0, 11.1, ..., 88.9, 100
     method = [0, 10, 20, 30, 40, 50, 95, 100, 100, 100]
-    full, ninety = (data_cost.bootstrap_saving(seeds(sac), seeds(HF[:, 0]), seeds(method),
-                                               seeds(HF[:, 0]), f, resamples=200)
+    full, ninety = (savings.bootstrap_saving(seeds(sac), seeds(HF[:, 0]), seeds(method),
+                                             seeds(HF[:, 0]), f, resamples=200)
                     for f in (1.0, 0.9))
     assert (full["hf_sac"], full["hf_method"]) == (10_000, 8_000)
     assert full["saving"] == full["low"] == full["high"] == pytest.approx(0.2)
@@ -212,8 +213,8 @@ def test_bootstrap_interval_covers_the_seed_spread():
     sac = seeds(np.linspace(0, 100, EPOCHS))
     fast = np.minimum(np.arange(EPOCHS) * 25.0, 100)
     method = np.stack([fast, fast, np.zeros(EPOCHS), np.zeros(EPOCHS)], axis=1)
-    r = data_cost.bootstrap_saving(sac, seeds(HF[:, 0]), method, seeds(HF[:, 0]), 0.5,
-                                   resamples=2000, seed=1)
+    r = savings.bootstrap_saving(sac, seeds(HF[:, 0]), method, seeds(HF[:, 0]), 0.5,
+                                 resamples=2000, seed=1)
     assert (r["hf_sac"], r["hf_method"]) == (6_000, 5_000)  # 55.6 >= 50 at epoch 6
     assert r["saving"] == pytest.approx(1 - 5 / 6)
     assert r["reached_fraction"] == pytest.approx(11 / 16, abs=0.03)
@@ -224,7 +225,7 @@ def test_bootstrap_interval_covers_the_seed_spread():
 def test_saving_is_undefined_where_sac_never_reaches_its_threshold():
     """SAC climbs to a negative final score, -10: 90% of it, -9, is above the whole curve."""
     sac = seeds(np.linspace(-100, -10, EPOCHS))
-    assert np.isnan(data_cost.saving(sac, seeds(HF[:, 0]), sac, seeds(HF[:, 0]), 0.9))
+    assert np.isnan(savings.saving(sac, seeds(HF[:, 0]), sac, seeds(HF[:, 0]), 0.9))
 
 
 @pytest.mark.slow  # the runs fixture: two runner subprocesses

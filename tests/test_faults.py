@@ -19,7 +19,7 @@ import pytest
 from mfsjax import rundir
 from mfsjax.rundir import RunDirError, RunLock, claim, differences, write_atomic
 from mfsjax.stopping import Stopped, StopSignals
-from mfsjax.train import make_trainer, train
+from mfsjax.train import RunSpec, make_trainer, train
 from mfsjax.train.checkpoints import CheckpointError
 from tests.test_train import SAC_CFG, SIM, TRAIN  # its shapes, protocol and compiled programs
 
@@ -112,16 +112,17 @@ def test_a_signal_before_the_first_epoch_stops_at_once_and_later_ones_wait():
 
 @pytest.fixture(scope="module")
 def trainer():
-    return make_trainer(TRAIN, SIM, SAC_CFG)
+    return make_trainer(RunSpec(TRAIN, SIM, SAC_CFG))
 
 
 @pytest.fixture(scope="module")
 def runs(trainer, tmp_path_factory):
     """The uninterrupted run's results, and a run directory stopped after epoch 2 of 3 (its
     checkpoints 1 and 2 kept)."""
-    reference, _ = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer)
+    reference, _ = train(RunSpec(TRAIN, SIM, SAC_CFG), progress=False, trainer=trainer)
     stopped = tmp_path_factory.mktemp("stopped")
-    train(TRAIN, SIM, SAC_CFG, run_dir=stopped, stop_after=2, progress=False, trainer=trainer)
+    train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=stopped, stop_after=2, progress=False,
+          trainer=trainer)
     return reference, stopped
 
 
@@ -158,7 +159,7 @@ def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous(runs, trainer, t
     shutil.copytree(stopped, run_dir)
     _damage(_checkpoint_file(run_dir, kind), how)
     capfd.readouterr()
-    results, _ = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, resume=True, progress=False,
+    results, _ = train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=run_dir, resume=True, progress=False,
                        trainer=trainer)
     err = capfd.readouterr().err
     assert results["scores"] == reference["scores"]  # epochs 2 and 3 run again, to the same end
@@ -177,7 +178,8 @@ def test_no_checkpoint_restores(runs, trainer, tmp_path, capfd):
     for step in ("1", "2"):
         _damage(run_dir / "checkpoints" / step / "meta/metadata", "missing")
     with pytest.raises(CheckpointError) as error:
-        train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, resume=True, progress=False, trainer=trainer)
+        train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=run_dir, resume=True, progress=False,
+              trainer=trainer)
     assert str(error.value) == (f"no checkpoint in {run_dir / 'checkpoints'} can be restored, so "
                                 f"resume=true has nothing to continue (overwrite=true starts over)")
 
@@ -192,12 +194,12 @@ def test_a_full_disk_leaves_the_previous_checkpoint(runs, trainer, tmp_path, mon
         return save(self, step, *args, **kwargs)
     monkeypatch.setattr(ocp.CheckpointManager, "save", full_at_2)
     with pytest.raises(CheckpointError) as error:
-        train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, progress=False, trainer=trainer)
+        train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=tmp_path, progress=False, trainer=trainer)
     assert str(error.value) == (f"checkpoint 2 could not be written to {tmp_path / 'checkpoints'}"
                                 f": No space left on device, errno 28; the earlier checkpoints "
                                 f"are as they were")
     monkeypatch.setattr(ocp.CheckpointManager, "save", save)
-    results, _ = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True, progress=False,
+    results, _ = train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=tmp_path, resume=True, progress=False,
                        trainer=trainer)
     assert results["scores"] == reference["scores"]
 
@@ -207,16 +209,15 @@ def test_a_run_directory_is_not_overwritten_by_accident(runs, trainer, tmp_path,
     run_dir = tmp_path / "run"
     shutil.copytree(stopped, run_dir)
     with pytest.raises(RunDirError, match="holds a run .*resume=true continues it"):
-        train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False, trainer=trainer)
+        train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=run_dir, progress=False, trainer=trainer)
     with pytest.raises(RunDirError) as error:
-        train(TRAIN.replace(updates_per_cycle=5), SIM, SAC_CFG, run_dir=run_dir, resume=True,
-              progress=False, trainer=make_trainer(TRAIN.replace(updates_per_cycle=5), SIM,
-                                                   SAC_CFG))
+        other = RunSpec(TRAIN.replace(updates_per_cycle=5), SIM, SAC_CFG)
+        train(other, run_dir=run_dir, resume=True, progress=False, trainer=make_trainer(other))
     assert str(error.value).startswith(f"resume=true: the run in {run_dir} has other settings: "
                                        f"train.updates_per_cycle: 5 now, 4 in the run (")
     capfd.readouterr()
-    results, _ = train(TRAIN.replace(cycles=2), SIM, SAC_CFG, run_dir=run_dir, overwrite=True,
-                       progress=False, trainer=trainer)
+    results, _ = train(RunSpec(TRAIN.replace(cycles=2), SIM, SAC_CFG), run_dir=run_dir,
+                       overwrite=True, progress=False, trainer=trainer)
     assert capfd.readouterr().err.startswith(
         "overwrite=true: removed metrics.jsonl, checkpoints, actor.msgpack")
     assert results["epochs"] == [1]
@@ -234,7 +235,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(run_dir: Path, *extra: str, signum=None, when=None) -> subprocess.CompletedProcess:
-    """The runner into run_dir; with signum, sent once when(run_dir, stderr so far) holds."""
+    """The runner into run_dir (its pid kept as .pid); with signum, sent once when(run_dir,
+    stderr so far) holds."""
     log = run_dir.parent / f"{run_dir.name}.stderr"
     with open(log, "w") as err:
         process = subprocess.Popen([*RUNNER, f"hydra.run.dir={run_dir}", *extra], cwd=ROOT,
@@ -244,7 +246,9 @@ def _run(run_dir: Path, *extra: str, signum=None, when=None) -> subprocess.Compl
                 time.sleep(0.05)
             process.send_signal(signum)
         process.wait(timeout=600)
-    return subprocess.CompletedProcess(process.args, process.returncode, "", log.read_text())
+    done = subprocess.CompletedProcess(process.args, process.returncode, "", log.read_text())
+    done.pid = process.pid
+    return done
 
 
 def _epochs(run_dir: Path) -> int:
@@ -270,6 +274,19 @@ def test_signals_stop_after_a_checkpoint_and_resume_to_the_uninterrupted_end(tmp
         resumed = _run(run_dir, "resume=true")
         assert resumed.returncode == 0, resumed.stderr
         assert json.loads((run_dir / "results.json").read_text())["scores"] == scores
+
+
+@pytest.mark.slow
+def test_a_killed_runs_directory_is_taken_over_with_a_note(tmp_path):
+    run_dir = tmp_path / "run"
+    killed = _run(run_dir, signum=signal.SIGKILL, when=lambda d, err: "0%|" in err)
+    assert killed.returncode == -signal.SIGKILL
+    holder = (run_dir / ".lock").read_text().strip()  # "pid@host", left by the killed run
+    assert holder.split("@")[0] == str(killed.pid)
+    again = _run(run_dir, "resume=true", "train.cycles=4")
+    assert again.returncode == 0, again.stderr
+    assert again.stderr.count(f"took over {run_dir / '.lock'} from process {holder}, which is "
+                              f"gone") == 1, again.stderr
 
 
 @pytest.mark.slow

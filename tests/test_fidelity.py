@@ -9,15 +9,16 @@ import pytest
 from hydra import compose, initialize
 
 from experiments.conf import FIDELITY_PRESETS, register, train_config
-from experiments.data_cost import cost_models
 from mfsjax import fidelity, sim
 from mfsjax.env import NavigationEnv
 from mfsjax.fidelity import Level, level_costs, level_index, paper_seconds, parse_schedule
 from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
+from mfsjax.savings import cost_models
 from mfsjax.sim import SimConfig
 from mfsjax.train import (
     EvalParams,
+    RunSpec,
     TrainConfig,
     eval_policy,
     level_config,
@@ -114,20 +115,20 @@ def test_cost_models_by_hand():
 
 @pytest.fixture(scope="module")
 def trainers():
-    return make_trainers(TRAIN, SIM, SAC_CFG)
+    return make_trainers(RunSpec(TRAIN, SIM, SAC_CFG))
 
 
 @pytest.fixture(scope="module")
 def reference(trainers, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("schedule")
-    results, carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False,
+    results, carry = train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=run_dir, progress=False,
                            trainer=trainers)
     return results, carry, run_dir
 
 
 def test_one_trainer_per_level_sharing_what_has_no_level(trainers):
     assert [(t.env.cfg.n_laser, t.env.cfg.substeps) for t in trainers] == [(0, 1), (4, 2), (8, 2)]
-    assert len({id(t.rollout_chunk) for t in trainers}) == 3
+    assert len({id(t.rollout_cycle) for t in trainers}) == 3
     assert len({id(t.evaluate) for t in trainers}) == len({id(t.update_k) for t in trainers}) == 1
 
 
@@ -179,9 +180,9 @@ def test_resume_in_mid_schedule_is_exact(reference, trainers, tmp_path):
     results, carry, _ = reference
     for stop in (1, 2):  # before the epoch that starts with a switch, and after the one with one
         run_dir = tmp_path / f"stop{stop}"
-        train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False, trainer=trainers,
+        train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=run_dir, progress=False, trainer=trainers,
               stop_after=stop)
-        resumed, resumed_carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, resume=True,
+        resumed, resumed_carry = train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=run_dir, resume=True,
                                        progress=False, trainer=trainers)
         assert resumed["scores"] == results["scores"]
         assert resumed["samples_by_level"] == results["samples_by_level"]
@@ -190,7 +191,7 @@ def test_resume_in_mid_schedule_is_exact(reference, trainers, tmp_path):
 
 def test_empty_buffer_at_switch_keeps_only_the_last_level(trainers, tmp_path):
     cfg = TRAIN.replace(empty_buffer_at_switch=True, cycles=4, fidelity=SCHEDULE)
-    _, carry = train(cfg, SIM, SAC_CFG, progress=False, trainer=trainers)
+    _, carry = train(RunSpec(cfg, SIM, SAC_CFG), progress=False, trainer=trainers)
     # 4 cycles: LF cycle 0, 4 rays cycle 1, HF cycles 2-3; only the HF level's are kept
     assert (np.asarray(carry.buffer.size) == 2 * 40 * SIM.n_vehicles).all()
 
@@ -206,11 +207,11 @@ def test_mfs_and_expert_follow_the_schedule_and_search_on_lf(num_envs, tmp_path)
                        updates_per_cycle=4, eval_episodes=2, num_envs=num_envs,
                        checkpoint_every=0, fidelity=((4, 2, 0.5), (8, 2, 1.0)))
     mfs_cfg = MFSConfig(search_decay=0.0)
-    results, _ = train(base, sim_cfg, sac_cfg, run_dir=tmp_path / "mfs", progress=False,
-                       mfs_cfg=mfs_cfg)
+    results, _ = train(RunSpec(base, sim_cfg, sac_cfg, mfs_cfg), run_dir=tmp_path / "mfs",
+                       progress=False)
     expert_cfg = mfs_cfg.replace(expert_path=results["actor"]["path"])
-    expert, _ = train(base.replace(method="expert"), sim_cfg, sac_cfg, run_dir=tmp_path / "x",
-                      progress=False, mfs_cfg=expert_cfg)
+    expert, _ = train(RunSpec(base.replace(method="expert"), sim_cfg, sac_cfg, expert_cfg),
+                      run_dir=tmp_path / "x", progress=False)
     for run in (results, expert):
         by_level = {k: np.asarray(v) for k, v in run["samples_by_level"].items()}
         stored = {k: np.asarray(v) for k, v in run["stored_by_level"].items()}

@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from experiments import data_cost, frontier
+from experiments import frontier
+from mfsjax.savings import cost_by_epoch, samples_by_level
 
 
 def _run(scores, by_level, updates, fidelity=(), method="sac", hf_level="128x10"):
@@ -72,9 +73,9 @@ def test_tuned_sac_and_the_savings(analysis):
 
 def test_an_older_file_counts_its_hf_samples_at_128_rays():
     old = {"scores": [[1.0]], "hf_samples_by_epoch": [[500.0]]}
-    by_level, hf_level = data_cost.samples_by_level(old, 128)
+    by_level, hf_level = samples_by_level(old, 128)
     assert hf_level == "128x10" and by_level["128x10"].tolist() == [[500.0]]
-    assert data_cost.cost_by_epoch(old, 128, "paper").tolist() == [[500.0]]
+    assert cost_by_epoch(old, 128, "paper").tolist() == [[500.0]]
 
 
 def test_describe_schedules():

@@ -16,7 +16,7 @@ import pytest
 from mfsjax.loggers import LoggerUnavailable, check_kind, make_logger, scalars
 from mfsjax.tally import LevelCounts, Tally, cost_record
 from mfsjax.train.config import TrainConfig
-from mfsjax.train.reporting import _epoch_record
+from mfsjax.train.reporting import epoch_record
 from mfsjax.validation import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,8 +25,8 @@ CONFIG = {"method": "sac", "seeds": 2, "train": {"cycles": 6, "fidelity": []},
 COSTS = {"c_hf_us": 2.0, "c_lf_us": 0.5}
 
 
-def epoch_record(epoch: int, score: float) -> dict:
-    """A metrics.jsonl record as `_epoch_record` makes it for 2 seeds (no training: the
+def stand_in_record(epoch: int, score: float) -> dict:
+    """A metrics.jsonl record as `epoch_record` makes it for 2 seeds (no training: the
     metrics are stand-ins), the seeds' scores score -+ 1."""
     cfg = TrainConfig(seeds=2, cycles=6, eval_every=2, steps_per_cycle=20, num_envs=2)
     per_episode = np.array([[score - 1, score - 1], [score + 1, score + 1]])  # (S, episodes)
@@ -41,11 +41,10 @@ def epoch_record(epoch: int, score: float) -> dict:
     tally = Tally.zeros(2)._replace(hf_samples=hf, lf_samples=np.array([0, 10 * epoch]))
     levels = LevelCounts.zeros().add("8x2", samples=hf, stored=hf)
     counts = {**cost_record(tally, COSTS), "level": "8x2", **levels.record()}
-    return _epoch_record(epoch, carry, cfg, eval_metrics, [cycle], [update], 1.0 * epoch,
-                         counts)
+    return epoch_record(epoch, carry, cfg, eval_metrics, [cycle], [update], 1.0 * epoch, counts)
 
 
-RECORDS = [epoch_record(1, 2.0), epoch_record(2, 5.0)]
+RECORDS = [stand_in_record(1, 2.0), stand_in_record(2, 5.0)]
 
 
 def test_scalars_flatten_and_log_each_per_seed_list_once():

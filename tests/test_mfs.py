@@ -22,11 +22,10 @@ from mfsjax.actors import load_expert
 from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.mfs import MFSConfig, Solver, make_mfs, run_cycle
 from mfsjax.puzzle import Puzzle, SearchConfig, extract_puzzles, solve
-from mfsjax.rollout import TrainCarry, explore_policy
+from mfsjax.rollout import TrainCarry, explore_policy, store_seed
 from mfsjax.sac import SACConfig, buffer_init, make_sac
 from mfsjax.tally import Tally
-from mfsjax.train import EVAL_SEED, TrainConfig, make_trainer, train
-from mfsjax.train.trainer import _store_seed
+from mfsjax.train import EVAL_SEED, RunSpec, TrainConfig, make_trainer, train
 from tests import golden
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,7 +71,7 @@ class NoAgent:
 def planted_rollout(cfg: MFSConfig):
     """The MFS rollout of one environment of the planted scene under cfg, with one seed's
     storing as a cycle ends; cached, so that the planted cycles of a cfg share its programs."""
-    return make_mfs(NavigationEnv(HF), to_first_target, cfg, num_envs=1, store=_store_seed)
+    return make_mfs(NavigationEnv(HF), to_first_target, cfg, num_envs=1, store=store_seed)
 
 
 def planted_cycle(cfg: MFSConfig, store: bool = False, search: SearchConfig | None = None):
@@ -112,7 +111,7 @@ def test_a_cycle_stored_as_it_ends_stores_what_its_trajectory_would(planted):
     crash transitions) and returns that Trajectory less obs, next_obs and sim."""
     carry, _, chunk, _ = planted
     seed = lambda tree: jax.tree.map(lambda x: x[0], tree)
-    expected = _store_seed(seed(carry), jax.tree.map(jnp.asarray, chunk)).buffer
+    expected = store_seed(seed(carry), jax.tree.map(jnp.asarray, chunk)).buffer
     stored, slim, _ = planted_cycle(PLANTED_CFG, store=True)
     jax.tree.map(np.testing.assert_array_equal, seed(stored.buffer), expected)
     assert int(expected.size) > int(seed(carry.buffer).size) > 0
@@ -162,7 +161,7 @@ def test_hf_and_lf_counts_of_the_planted_puzzle_are_exact(planted):
 def mfs_trainer():
     """The trainer of this module's run; cached, so that test_mfs_authors' and
     test_mfs_options' runs of these shapes share its compiled evaluation."""
-    return make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=MFS_CFG)
+    return make_trainer(RunSpec(TRAIN, SIM, SAC_CFG, MFS_CFG))
 
 
 @pytest.fixture(scope="module")
@@ -189,20 +188,20 @@ def reference(trainer, tmp_path_factory):
         return answer, counts, last
 
     def chunk_recording(carry, cycle, uniform, expert_params):
-        carry, report = trainer.mfs.chunk(carry, cycle, uniform, expert_params)
+        carry, report = trainer.exploration.chunk(carry, cycle, uniform, expert_params)
         loop = (report.steps, carry.env_state, carry.obs, carry.key, carry.explore)
-        can_step = jax.vmap(trainer.mfs.seed.can_step, in_axes=(0, None, None))(
+        can_step = jax.vmap(trainer.exploration.seed.can_step, in_axes=(0, None, None))(
             loop, cycle, cycle + MFS_CFG.run_ahead)
         chunks.append(jax.device_get((report, can_step)))
         return carry, report
 
     decide = mfs.decide
     run_dir = tmp_path_factory.mktemp("mfs")
-    recorded = trainer._replace(mfs=trainer.mfs._replace(chunk=chunk_recording))
+    recorded = trainer._replace(exploration=trainer.exploration._replace(chunk=chunk_recording))
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(mfs.host, "decide", recording)  # where run_cycle looks it up
-        results, carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False,
-                               trainer=recorded, mfs_cfg=MFS_CFG)
+        results, carry = train(RunSpec(TRAIN, SIM, SAC_CFG, MFS_CFG), run_dir=run_dir,
+                               progress=False, trainer=recorded)
     return Reference(results, carry, decisions, run_dir, chunks)
 
 
@@ -291,22 +290,22 @@ def test_evaluation_never_uses_plans(reference, trainer):
 
 def test_the_mfs_run_is_deterministic_for_a_seed(reference, trainer):
     results, carry, _, _, _ = reference
-    again, carry_again = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer,
-                               mfs_cfg=MFS_CFG)
+    again, carry_again = train(RunSpec(TRAIN, SIM, SAC_CFG, MFS_CFG), progress=False,
+                               trainer=trainer)
     for key in ("scores", "hf_samples", "lf_samples", "puzzles_found", "puzzles_solved"):
         assert again[key] == results[key], key
     jax.tree.map(np.testing.assert_array_equal, carry_again, carry)
-    other, _ = train(TRAIN.replace(seed=3), SIM, SAC_CFG, progress=False, trainer=trainer,
-                     mfs_cfg=MFS_CFG)
+    other, _ = train(RunSpec(TRAIN.replace(seed=3), SIM, SAC_CFG, MFS_CFG), progress=False,
+                     trainer=trainer)
     assert other["scores"] != results["scores"]
 
 
 def test_an_interrupted_mfs_run_resumes_exactly(reference, trainer, tmp_path):
     results, carry, _, _, _ = reference
-    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False, trainer=trainer,
-          mfs_cfg=MFS_CFG)
-    resumed, carry_resumed = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True,
-                                   progress=False, trainer=trainer, mfs_cfg=MFS_CFG)
+    train(RunSpec(TRAIN, SIM, SAC_CFG, MFS_CFG), run_dir=tmp_path, stop_after=1, progress=False,
+          trainer=trainer)
+    resumed, carry_resumed = train(RunSpec(TRAIN, SIM, SAC_CFG, MFS_CFG), run_dir=tmp_path,
+                                   resume=True, progress=False, trainer=trainer)
     for key in ("scores", "hf_samples", "lf_samples", "puzzles_found", "final_hf_samples_per_seed"):
         assert resumed[key] == results[key], key
     jax.tree.map(np.testing.assert_array_equal, carry_resumed, carry)
@@ -315,7 +314,7 @@ def test_an_interrupted_mfs_run_resumes_exactly(reference, trainer, tmp_path):
 def test_no_recompiles_across_chunks_cycles_and_runs(reference, trainer):
     _, _, decisions, _, _ = reference
     assert len(decisions) >= 2  # several chunks with puzzles, each followed by a resolve
-    traces = trainer.mfs.traces  # after three runs of several cycles of several chunks each
+    traces = trainer.exploration.traces  # after three runs of several cycles of several chunks each
     assert {"chunk", "finish"} <= set(traces) and any(k.startswith("resolve/") for k in traces)
     # each function once per transfer size (init: once per trainer.init call)
     assert {v for k, v in traces.items() if k != "init"} == {1}, traces
@@ -335,9 +334,9 @@ def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference,
                  expert_params, carry.agent.actor_params)
     rollout = make_mfs(trainer.env, explore_policy(trainer.sac), cfg, TRAIN.num_envs,
                        trainer.sac, expert=True)
-    expert_trainer = trainer._replace(mfs=rollout)
-    out, expert_carry = train(TRAIN.replace(method="expert"), SIM, SAC_CFG, progress=False,
-                              trainer=expert_trainer, mfs_cfg=cfg)
+    spec = RunSpec(TRAIN.replace(method="expert"), SIM, SAC_CFG, cfg)
+    expert_trainer = trainer._replace(exploration=rollout, spec=spec)
+    out, expert_carry = train(spec, progress=False, trainer=expert_trainer)
     assert sum(out["final_puzzles_found_per_seed"]) > 0
     assert out["lf_samples"][-1] == 0 and sum(out["final_puzzles_solved_per_seed"]) == 0
     # more cycles by hand: every planned action is the expert's mean action
@@ -356,7 +355,7 @@ def test_expert_loads_the_saved_policy_and_its_dep_vehicles_follow_it(reference,
 
 def test_expert_without_a_compatible_saved_policy_fails_naming_the_field(tmp_path):
     with pytest.raises(ValueError, match=r"MFSConfig.expert_path='' is invalid"):
-        train(TRAIN.replace(method="expert"), SIM, SAC_CFG, mfs_cfg=MFS_CFG)
+        train(RunSpec(TRAIN.replace(method="expert"), SIM, SAC_CFG, MFS_CFG))
     other = make_sac(SACConfig(hidden=(4,)), 2 + SIM.obs_laser_dim)  # SAC_CFG: (16,)
     path = tmp_path / "small.msgpack"
     path.write_bytes(serialization.to_bytes(other.networks.actor_init(jax.random.PRNGKey(0))))
@@ -372,7 +371,7 @@ def test_expert_without_a_compatible_saved_policy_fails_naming_the_field(tmp_pat
     (lambda: MFSConfig(search={"n_actions": 4}), "MFSConfig.search.n_actions=4 is invalid"),
     (lambda: MFSConfig(search={"horizon": None}), "MFSConfig.search.horizon=None is invalid"),
     (lambda: MFSConfig(chunk_steps=-1), "MFSConfig.chunk_steps=-1 is invalid"),
-    (lambda: make_trainer(TRAIN.replace(steps_per_cycle=10, cycles=4), SIM, SAC_CFG),
+    (lambda: make_trainer(RunSpec(TRAIN.replace(steps_per_cycle=10, cycles=4), SIM, SAC_CFG)),
      "TrainConfig.steps_per_cycle=10 is invalid for method='mfs': allowed sim.max_steps"),
 ])
 def test_bad_settings_fail_naming_field_value_and_allowed(make, message):
@@ -418,9 +417,9 @@ def test_runner_refuses_expert_without_a_saved_policy(tmp_path):
 def test_compile_transfers_changes_nothing_and_leaves_nothing_to_compile(trainer):
     carry = trainer.init(jnp.stack([jax.random.PRNGKey(7 + s) for s in range(TRAIN.seeds)]))
     before = jax.device_get(carry)
-    carry = mfs.compile_transfers(trainer.mfs, carry)
+    carry = mfs.compile_transfers(trainer.exploration, carry)
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(carry), before)
-    traces = trainer.mfs.traces
+    traces = trainer.exploration.traces
     for rows in (1, 2, 3):  # rows_bucket of 1..3 environments: 1, 2 and (capped at E) 3
         assert traces[f"resolve/{rows}"] == traces[f"paused_puzzles/{rows}"] == 1, traces
 

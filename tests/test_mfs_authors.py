@@ -15,7 +15,7 @@ from mfsjax import mfs, sim
 from mfsjax.mfs import MFSConfig, Solver, run_cycle
 from mfsjax.puzzle import SearchConfig, solve
 from mfsjax.tally import Tally
-from mfsjax.train import TrainConfig, make_trainer, seed_keys, train
+from mfsjax.train import RunSpec, TrainConfig, make_trainer, seed_keys, train
 from tests.test_mfs import (
     HF,
     PLANT,
@@ -59,7 +59,7 @@ def gate_cycles(cfg: MFSConfig, cycles: int, reached: float | None = None,
     MFSState.reached after it; reached, when given, is set before the first cycle."""
     train_cfg = TrainConfig(method="mfs", cycles=run_cycles, eval_every=2, steps_per_cycle=20,
                             num_envs=16, checkpoint_every=0)
-    trainer = make_trainer(train_cfg, SIM2, SAC_CFG, mfs_cfg=cfg)
+    trainer = make_trainer(RunSpec(train_cfg, SIM2, SAC_CFG, cfg))
     carry = trainer.init(seed_keys(train_cfg))
     if reached is not None:
         carry = carry.replace(explore=carry.explore.replace(
@@ -67,7 +67,8 @@ def gate_cycles(cfg: MFSConfig, cycles: int, reached: float | None = None,
     solver, tally, per_cycle = Solver(SIM2, cfg), Tally.zeros(1), []
     for cycle in range(cycles):
         before = tally
-        carry, chunk, tally = run_cycle(trainer.mfs, solver, carry, cycle, jnp.asarray(True),
+        carry, chunk, tally = run_cycle(trainer.exploration, solver, carry, cycle,
+                                        jnp.asarray(True),
                                         None, tally)
         delta = {name: int(getattr(tally, name)[0] - getattr(before, name)[0])
                  for name in Tally._fields}
@@ -197,14 +198,14 @@ GATED = MFSConfig(search_decay=3.0, search_window="start", failed_search="retry"
 def test_a_gated_authors_run_resumes_exactly(tmp_path):
     """test_mfs's run (its SAC side from test_mfs's trainer) under the authors' options."""
     like = mfs_trainer()  # the SAC side is the same: reuse its compiled functions
-    trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=GATED)._replace(
+    trainer = make_trainer(RunSpec(TRAIN, SIM, SAC_CFG, GATED))._replace(
         evaluate=like.evaluate, cycle_metrics=like.cycle_metrics, update_k=like.update_k)
-    whole, carry = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer, mfs_cfg=GATED)
+    whole, carry = train(RunSpec(TRAIN, SIM, SAC_CFG, GATED), progress=False, trainer=trainer)
     assert whole["puzzles_gated_out"][-1] > 0 and whole["puzzles_found"][-1] > 0
-    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=1, progress=False,
-          trainer=trainer, mfs_cfg=GATED)
-    resumed, carry_resumed = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True,
-                                   progress=False, trainer=trainer, mfs_cfg=GATED)
+    train(RunSpec(TRAIN, SIM, SAC_CFG, GATED), run_dir=tmp_path, stop_after=1, progress=False,
+          trainer=trainer)
+    resumed, carry_resumed = train(RunSpec(TRAIN, SIM, SAC_CFG, GATED), run_dir=tmp_path,
+                                   resume=True, progress=False, trainer=trainer)
     for key in ("scores", "hf_samples", "lf_samples", "lf_samples_as_authors",
                 "puzzles_found", "puzzles_gated_out", "retries"):
         assert resumed[key] == whole[key], key

@@ -16,7 +16,7 @@ import pytest
 
 from mfsjax import mfs
 from mfsjax.mfs import MFSConfig
-from mfsjax.train import make_trainer, train
+from mfsjax.train import RunSpec, make_trainer, train
 from tests import test_mfs
 from tests.test_mfs import SAC_CFG, SIM
 
@@ -31,26 +31,27 @@ class Run:
     def __init__(self, cfg: MFSConfig):
         # the SAC side is test_mfs's: reuse its compiled functions of the policy and trajectory
         like = test_mfs.mfs_trainer()
-        trainer = make_trainer(TRAIN, SIM, SAC_CFG, mfs_cfg=cfg)._replace(
+        trainer = make_trainer(RunSpec(TRAIN, SIM, SAC_CFG, cfg))._replace(
             evaluate=like.evaluate, cycle_metrics=like.cycle_metrics)
         self.trainer = trainer
         self.records = []  # per resolve: (episode, t, t_start, decided, rewound) (S, E) each
-        resolve = trainer.mfs.resolve
+        resolve = trainer.exploration.resolve
 
         def recording(carry, decisions):
             state = carry.explore
             episode, t, t_start, paused = (np.asarray(x) for x in jax.device_get(
                 (state.episode, state.puzzle.t, state.puzzle.t_start, state.paused)))
-            decided = mfs.pending_mask(trainer.mfs, decisions.index)
-            rewind = mfs.pending_mask(trainer.mfs, np.where(decisions.rewind, decisions.index,
+            decided = mfs.pending_mask(trainer.exploration, decisions.index)
+            rewind = mfs.pending_mask(trainer.exploration,
+                                      np.where(decisions.rewind, decisions.index,
                                                             TRAIN.num_envs))
             self.records.append((episode, t, t_start, decided & paused,
                                  rewind & decided & paused))
             return resolve(carry, decisions)
 
-        trainer = trainer._replace(mfs=trainer.mfs._replace(resolve=recording))
-        self.results, self.carry = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer,
-                                         mfs_cfg=cfg)
+        trainer = trainer._replace(exploration=trainer.exploration._replace(resolve=recording))
+        self.results, self.carry = train(RunSpec(TRAIN, SIM, SAC_CFG, cfg), progress=False,
+                                         trainer=trainer)
 
     def rewound_steps(self) -> np.ndarray:
         """(S,) HF steps simulated and then rewound: t_start..t of every rewind."""

@@ -1,5 +1,6 @@
 """Every notebook in notebooks/ is stored with its outputs (fast: every cell that draws has one,
-and the file stays small), and runs top to bottom without an error with what it computed
+the file stays small, and no stored output shows an absolute path, a warning or stderr, a check
+tried on doctored copies too), and runs top to bottom without an error with what it computed
 holding: after its last cell, one more cell (run in the notebook's kernel) prints its variables
 as JSON, which the test checks against a second way of knowing (the NumPy twin, a fresh search
 in this process, counts the protocol fixes). Slow: the kernels start JAX and notebook 03 trains."""
@@ -81,6 +82,69 @@ def test_drawing_cells_have_stored_outputs(path):
     for cell in drawing:
         shown = {k for o in cell.outputs for k in o.get("data", {})}
         assert shown & set(SHOWN), f"{path.name}: no stored output for\n{cell.source[:200]}"
+
+
+ABSOLUTE_PATH = re.compile(r"/work/|/home/|/tmp/|/Users/|/root/|[A-Za-z]:\\")
+WARNING = re.compile(r"Warning|WARNING")
+
+
+def output_problems(notebook: nbformat.NotebookNode) -> list[str]:
+    """What a stored output must not show: an absolute path of the machine that ran it, a
+    warning, anything on stderr. Text outputs only (streams, text/*, tracebacks): base64
+    images can hold '/tmp/' by chance."""
+    problems = []
+    for index, cell in enumerate(notebook.cells):
+        for out in cell.get("outputs", []):
+            where = f"cell {index} ({out.output_type})"
+            if out.output_type == "stream" and out.name == "stderr":
+                problems.append(f"{where}: stderr: {out.text[:120]!r}")
+            texts = [out.get("text", ""), *out.get("traceback", [])]
+            texts += [v if isinstance(v, str) else "".join(v)
+                      for k, v in out.get("data", {}).items() if k.startswith("text/")]
+            for text in texts:
+                for pattern, what in ((ABSOLUTE_PATH, "an absolute path"), (WARNING, "a warning")):
+                    found = pattern.search(text)
+                    if found:
+                        shown = text[max(0, found.start() - 40):found.end() + 40]
+                        problems.append(f"{where}: {what}: {shown!r}")
+    return problems
+
+
+@pytest.mark.parametrize("path", NOTEBOOK_PATHS, ids=lambda p: p.stem)
+def test_stored_outputs_hold_no_path_and_no_warning(path):
+    assert output_problems(nbformat.read(path, as_version=4)) == []
+
+
+DOCTORED = {  # one output each that the check above must refuse
+    "stderr": nbformat.v4.new_output("stream", name="stderr", text="compiling...\n"),
+    "a tmp path": nbformat.v4.new_output(
+        "execute_result", data={"text/plain": "PosixPath('/tmp/tmps5zxf9fz/trained.gif')"},
+        execution_count=1),
+    "a home path": nbformat.v4.new_output("stream", name="stdout",
+                                          text="results in /home/me/outputs\n"),
+    "a windows path": nbformat.v4.new_output(
+        "display_data", data={"text/html": "<p>C:\\Users\\me\\run</p>"}),
+    "a warning": nbformat.v4.new_output(
+        "stream", name="stdout", text="UserWarning: the figure layout has changed\n"),
+    "a traceback": nbformat.v4.new_output(
+        "error", ename="ValueError", evalue="x",
+        traceback=['File "/work/mfsjax/sim/step.py", line 3']),
+}
+
+
+@pytest.mark.parametrize("kind", DOCTORED)
+def test_the_output_check_refuses_a_doctored_notebook(kind, tmp_path):
+    """A copy of a stored notebook with one bad output added fails the check; the copy
+    without it passes."""
+    notebook = nbformat.read(NOTEBOOK_PATHS[-1], as_version=4)
+    code = next(cell for cell in notebook.cells if cell.cell_type == "code")
+    code.outputs.append(DOCTORED[kind])
+    copy = tmp_path / "doctored.ipynb"
+    nbformat.write(notebook, copy)
+    problems = output_problems(nbformat.read(copy, as_version=4))
+    assert len(problems) == 1, problems
+    code.outputs.pop()
+    assert output_problems(notebook) == []
 
 
 @pytest.mark.slow

@@ -28,7 +28,7 @@ from mfsjax.puzzle import (
     solve,
     solve_many,
 )
-from mfsjax.puzzle.search import FRONTIER_MIN, _parse, _solve_generators
+from mfsjax.puzzle.search import FRONTIER_MIN, parse_puzzle, solve_generators
 from mfsjax.sim import SimConfig
 
 LF = SimConfig().lf()
@@ -278,12 +278,12 @@ def mixed_puzzles(seed=30):
                                       "t_max": 300}])
 def test_solve_many_answers_each_puzzle_as_solve_alone(options):
     """A batch mixing 1 to 6 vehicles with and without obstacles (the vectorised frontier),
-    each puzzle alone (`solve`) and the generator search (`_solve_generators`, record=True's
+    each puzzle alone (`solve`) and the generator search (`solve_generators`, record=True's
     path) give the same plans."""
     puzzles = mixed_puzzles()
     assert len(puzzles) >= FRONTIER_MIN  # so the batch runs as the frontier, alone does not
     batch = solve_many(puzzles, lf(6), **options)
-    reference = _solve_generators([_parse(i, p) for i, p in enumerate(puzzles)], lf(6),
+    reference = solve_generators([parse_puzzle(i, p) for i, p in enumerate(puzzles)], lf(6),
                                   SearchConfig(**options))
     for (pose, target, obstacles), plan, generated in zip(puzzles, batch, reference):
         alone = solve(pose, target, lf(len(pose)), obstacles=obstacles, **options)
@@ -303,7 +303,7 @@ def test_frontier_matches_the_generator_search_on_other_simulators(changes):
     for options in ({"t_multi": 1, "t_max": 60, "drop_undo": True, "prune_visited": True},
                     {"margin": 0.0}):
         batch = solve_many(puzzles, cfg, **options)
-        reference = _solve_generators([_parse(i, p) for i, p in enumerate(puzzles)], cfg,
+        reference = solve_generators([parse_puzzle(i, p) for i, p in enumerate(puzzles)], cfg,
                                       SearchConfig(**options))
         assert [(p.success, p.lf_steps, p.nodes, p.depth) for p in batch] == [
             (p.success, p.lf_steps, p.nodes, p.depth) for p in reference]

@@ -22,7 +22,7 @@ from mfsjax.sac import (
     squashed_log_prob,
 )
 from mfsjax.sim import SimConfig
-from mfsjax.train import TrainConfig, check_compatible, raise_if_nonfinite_updates
+from mfsjax.train import RunSpec, TrainConfig, raise_if_nonfinite_updates
 
 OBS = 6
 CFG = SACConfig(hidden=(16, 16), batch_size=8, buffer_size=64)
@@ -273,4 +273,4 @@ def test_train_config_validation(changes, message):
 def test_buffer_must_hold_one_cycle():
     with pytest.raises(ValueError, match="SACConfig.buffer_size=1000 is invalid: allowed >= "
                                          "the rows one cycle stores"):
-        check_compatible(TrainConfig(num_envs=4), SimConfig(), SACConfig(buffer_size=1000))
+        RunSpec(TrainConfig(num_envs=4), SimConfig(), SACConfig(buffer_size=1000))

@@ -1,4 +1,5 @@
-"""The permutation test of an HF saving and the SAC-against-itself placebo."""
+"""The permutation test of an HF saving and the SAC-against-itself placebo (`mfsjax.savings`),
+and the significance command that pools and prints them."""
 
 import json
 
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 
 from experiments import significance
+from mfsjax.savings import permutation_test, placebo
 
 EPOCHS = 10
 HF = np.arange(1, EPOCHS + 1, dtype=float) * 1000  # HF samples by the end of each epoch
@@ -26,8 +28,7 @@ def ramps(reach_epoch, n, rng):
 def test_identical_seeds_save_nothing_and_p_is_one():
     """Every seed the same: every shuffle saves exactly 0, as observed, so p = 1."""
     scores, hf = group([np.linspace(0, 100, EPOCHS)] * 6)
-    t = significance.permutation_test(scores[:, :3], hf[:, :3], scores[:, 3:], hf[:, 3:], 0.5,
-                                      draws=200)
+    t = permutation_test(scores[:, :3], hf[:, :3], scores[:, 3:], hf[:, 3:], 0.5, draws=200)
     assert t["saving"] == 0.0 and t["p_value"] == 1.0
     assert t["null_low"] == t["null_high"] == 0.0
 
@@ -39,7 +40,7 @@ def test_a_faster_method_is_significant_and_its_shuffles_are_not():
     rng = np.random.default_rng(0)
     sac, sac_hf = group(ramps(10, 4, rng))
     fast, fast_hf = group(ramps(5, 4, rng))
-    t = significance.permutation_test(sac, sac_hf, fast, fast_hf, 0.45, draws=4000)
+    t = permutation_test(sac, sac_hf, fast, fast_hf, 0.45, draws=4000)
     assert t["saving"] == pytest.approx(0.4)
     assert t["p_value"] == pytest.approx(1 / 70, abs=0.01)
     assert t["null_high"] < t["saving"]
@@ -50,17 +51,17 @@ def test_placebo_is_centred_on_zero_and_counts_large_savings():
     signs; with a quarter of the seeds twice as fast, some splits save >= 23%."""
     rng = np.random.default_rng(1)
     scores, hf = group(ramps(8, 12, rng))
-    p = significance.placebo(scores, hf, 4, 0.5, draws=2000)
+    p = placebo(scores, hf, 4, 0.5, draws=2000)
     assert p["median"] == 0.0 and p["share_at_least"] == 0.0
     mixed, mixed_hf = group(ramps(8, 9, rng) + ramps(4, 3, rng))
-    q = significance.placebo(mixed, mixed_hf, 4, 0.5, draws=2000)
+    q = placebo(mixed, mixed_hf, 4, 0.5, draws=2000)
     assert q["low"] < 0 < q["high"] and 0 < q["share_at_least"] < 0.5
 
 
 def test_placebo_groups_must_be_disjoint():
     scores, hf = group([np.linspace(0, 100, EPOCHS)] * 5)
     with pytest.raises(ValueError, match="group 3 is invalid: allowed 1 to 2"):
-        significance.placebo(scores, hf, 3, 1.0, draws=10)
+        placebo(scores, hf, 3, 1.0, draws=10)
 
 
 def results_file(path, methods):
@@ -123,8 +124,8 @@ def test_pool_joins_each_methods_distinct_seeds(tmp_path, capsys):
     analysis = json.loads(out.read_text())
     assert analysis["pooled_sac_seeds"] == 7 and analysis["placebo"][0]["group"] == 3
     join = lambda m, i: np.concatenate([first[m][i], second[m][i]], axis=1)
-    expected = significance.permutation_test(join("sac", 0), join("sac", 1), join("mfs", 0),
-                                             join("mfs", 1), 0.5, draws=200)
+    expected = permutation_test(join("sac", 0), join("sac", 1), join("mfs", 0), join("mfs", 1),
+                                0.5, draws=200)
     assert analysis["permutation"]["pooled"]["mfs"][0] == expected
     assert "pooled" in capsys.readouterr().out
 

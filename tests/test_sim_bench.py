@@ -24,6 +24,8 @@ def test_jaxnav_case_writes_positive_rates_their_ratio_and_the_machine(tmp_path)
     ours, theirs = row["jax_vehicle_steps_per_s"], row["jaxnav_vehicle_steps_per_s"]
     assert ours > 0 and theirs > 0
     assert row["ours_over_jaxnav"] == pytest.approx(ours / theirs)
+    assert row["no_rays_vehicle_steps_per_s"] > 0
+    assert row["no_rays_over_jaxnav"] == pytest.approx(row["no_rays_vehicle_steps_per_s"] / theirs)
     meta = result["meta"]
     assert meta["jaxnav"].startswith("jaxmarl ") and meta["commit"]
     assert len(meta["load_average_at_start"]) == len(meta["load_average_at_end"]) == 3

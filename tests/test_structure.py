@@ -1,5 +1,7 @@
 """The project's module structure: no import cycles among its modules (imports inside
-functions included), and neither the library nor the experiments import the benchmarks."""
+functions included), neither the library nor the experiments import the benchmarks, and what
+experiments and benchmarks share is in the library (or in experiments/conf.py, the runner's
+registry, and benchmarks/report.py, the benchmarks' report I/O), not in one another."""
 
 import ast
 from pathlib import Path
@@ -62,3 +64,20 @@ def test_the_library_and_the_experiments_import_no_benchmark():
     offending = {name: sorted(t for t in targets if t.startswith("benchmarks"))
                  for name, targets in graph.items() if not name.startswith("benchmarks")}
     assert {name: targets for name, targets in offending.items() if targets} == {}
+
+
+SHARED = {"experiments": {"experiments.conf"}, "benchmarks": {"benchmarks.report"}}
+
+
+def test_no_experiment_or_benchmark_imports_another():
+    graph = import_graph()
+    offending = {}
+    for name, targets in graph.items():
+        package = name.partition(".")[0]
+        if package not in SHARED or name in SHARED[package]:
+            continue
+        others = {t for t in targets if t.startswith(("experiments", "benchmarks"))}
+        others -= SHARED[package]
+        if others:
+            offending[name] = sorted(others)
+    assert offending == {}

@@ -15,11 +15,18 @@ from hydra.errors import ConfigCompositionException
 
 from experiments import train as experiments_train
 from experiments.conf import register
-from mfsjax.rollout import EpochOutputs
+from mfsjax.methods import EpochOutputs
 from mfsjax.rundir import RunDirError
 from mfsjax.sac import SACConfig, UpdateMetrics
 from mfsjax.sim import SimConfig
-from mfsjax.train import TrainConfig, make_trainer, raise_if_nonfinite_epoch, seed_keys, train
+from mfsjax.train import (
+    RunSpec,
+    TrainConfig,
+    make_trainer,
+    raise_if_nonfinite_epoch,
+    seed_keys,
+    train,
+)
 from tests import golden
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,13 +48,13 @@ FOUR_DEVICES = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
 
 @pytest.fixture(scope="module")
 def trainer():
-    return make_trainer(TRAIN, SIM, SAC_CFG)
+    return make_trainer(RunSpec(TRAIN, SIM, SAC_CFG))
 
 
 @pytest.fixture(scope="module")
 def reference(trainer, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("reference")
-    results, carry = train(TRAIN, SIM, SAC_CFG, run_dir=run_dir, progress=False,
+    results, carry = train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=run_dir, progress=False,
                            trainer=trainer)
     return results, carry, run_dir
 
@@ -101,7 +108,7 @@ def test_warm_up_acts_uniformly_on_the_action_square(trainer, reference):
     corr = np.corrcoef(warm[..., 0].ravel(), warm[..., 1].ravel())[0, 1]
     assert abs(corr) < 4 / np.sqrt(n)
     assert ks_uniform(0.5 * warm) > 1.949 / np.sqrt(n)  # the test tells a narrower law apart
-    first, chunk = trainer.rollout_chunk(trainer.init(seed_keys(TRAIN)), jnp.asarray(True))
+    first, chunk = trainer.rollout_cycle(trainer.init(seed_keys(TRAIN)), jnp.asarray(True))
     np.testing.assert_array_equal(
         np.asarray(chunk.transitions.action).reshape(warm.shape), warm)
 
@@ -118,7 +125,7 @@ def test_warm_up_actions_ignore_the_actor(trainer):
     for uniform in (True, False):
         for name, carry in (("own", trainer.init(seed_keys(TRAIN))),
                             ("other", with_other(trainer.init(seed_keys(TRAIN))))):
-            _, chunk = trainer.rollout_chunk(carry, jnp.asarray(uniform))
+            _, chunk = trainer.rollout_cycle(carry, jnp.asarray(uniform))
             actions[uniform, name] = np.asarray(chunk.transitions.action)
     np.testing.assert_array_equal(actions[True, "own"], actions[True, "other"])
     assert not np.allclose(actions[False, "own"], actions[False, "other"])
@@ -126,19 +133,20 @@ def test_warm_up_actions_ignore_the_actor(trainer):
 
 def test_the_same_seed_gives_the_same_run(trainer, reference):
     results, carry, _ = reference
-    again, carry_again = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer)
+    again, carry_again = train(RunSpec(TRAIN, SIM, SAC_CFG), progress=False, trainer=trainer)
     assert again["scores"] == results["scores"]
     same_tree(carry_again, carry)
-    other, _ = train(TRAIN.replace(seed=5), SIM, SAC_CFG, progress=False, trainer=trainer)
+    other, _ = train(RunSpec(TRAIN.replace(seed=5), SIM, SAC_CFG), progress=False, trainer=trainer)
     assert other["scores"] != results["scores"]
     assert other["naive"] == results["naive"]  # the evaluation scenes ignore the training seed
 
 
 def test_resume_ends_exactly_where_the_uninterrupted_run_ends(trainer, reference, tmp_path):
     results, carry, run_dir = reference
-    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, stop_after=2, progress=False, trainer=trainer)
+    train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=tmp_path, stop_after=2, progress=False,
+          trainer=trainer)
     assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 2
-    resumed, carry_resumed = train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, resume=True,
+    resumed, carry_resumed = train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=tmp_path, resume=True,
                                    progress=False, trainer=trainer)
     assert resumed["scores"] == results["scores"]
     same_tree(carry_resumed, carry)
@@ -150,17 +158,17 @@ def test_resume_ends_exactly_where_the_uninterrupted_run_ends(trainer, reference
 def test_resume_refuses_another_configuration(trainer, reference):
     _, _, run_dir = reference
     with pytest.raises(RunDirError, match="has other settings: train.seed: 1 now, 0 in the run"):
-        train(TRAIN.replace(seed=1), SIM, SAC_CFG, run_dir=run_dir, resume=True,
+        train(RunSpec(TRAIN.replace(seed=1), SIM, SAC_CFG), run_dir=run_dir, resume=True,
               progress=False, trainer=trainer)
 
 
 def use_host_loop(monkeypatch):
     """Method sac without its run_epoch: train runs the host loop (one call per piece and
     cycle, as mfs and expert do) of the trainer's pieces."""
-    from mfsjax import train as train_module
-    from mfsjax.rollout import sac_explorer
-    monkeypatch.setitem(train_module.EXPLORERS, "sac", lambda trainer, train_cfg, *_: sac_explorer(
-        trainer.rollout_chunk, train_cfg.steps_per_cycle * train_cfg.num_envs))
+    from mfsjax import methods
+    from mfsjax.methods.sac import sac_explorer
+    monkeypatch.setattr(methods.get("sac"), "explorer", lambda trainer, spec: sac_explorer(
+        trainer.rollout_cycle, spec.train.steps_per_cycle * spec.train.num_envs))
 
 
 # the device epoch compiles anew for every trainer whose pieces are replaced (about 10 s each):
@@ -176,9 +184,10 @@ def test_nonfinite_loss_stops_the_run_with_its_update_step(trainer, loop, monkey
 
     def store_nan(carry, chunk):
         transitions = chunk.transitions._replace(reward=chunk.transitions.reward * jnp.nan)
-        return trainer.store_chunk(carry, chunk._replace(transitions=transitions))
+        return trainer.store_cycle(carry, chunk._replace(transitions=transitions))
     with pytest.raises(FloatingPointError, match=r"update step 0 \(cycle 0, seed index 0\)"):
-        train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer._replace(store_chunk=store_nan))
+        train(RunSpec(TRAIN, SIM, SAC_CFG), progress=False,
+              trainer=trainer._replace(store_cycle=store_nan))
 
 
 @pytest.mark.parametrize("loop", LOOPS)
@@ -192,16 +201,16 @@ def test_nonfinite_action_is_not_stored_and_stops_the_run_with_its_cycle(trainer
 
     def rollout_nan(carry, uniform):
         bad = (carry.env_steps == TRAIN.steps_per_cycle) & (jnp.arange(TRAIN.seeds) == 1)
-        carry, chunk = trainer.rollout_chunk(carry, uniform)
+        carry, chunk = trainer.rollout_cycle(carry, uniform)
         action = jnp.where(bad[:, None, None, None, None], jnp.nan, chunk.transitions.action)
         return carry, chunk._replace(transitions=chunk.transitions._replace(action=action),
                                      finite=chunk.finite & ~bad)
     with pytest.raises(FloatingPointError, match=r"non-finite action in the rollout of cycle 1 "
                        r"\(seed index 1\); its transitions were not stored"):
-        train(TRAIN, SIM, SAC_CFG, progress=False,
-              trainer=trainer._replace(rollout_chunk=rollout_nan))
-    carry, chunk = trainer.rollout_chunk(trainer.init(seed_keys(TRAIN)), jnp.asarray(True))
-    stored = trainer.store_chunk(carry, chunk._replace(finite=jnp.array([True, False])))
+        train(RunSpec(TRAIN, SIM, SAC_CFG), progress=False,
+              trainer=trainer._replace(rollout_cycle=rollout_nan))
+    carry, chunk = trainer.rollout_cycle(trainer.init(seed_keys(TRAIN)), jnp.asarray(True))
+    stored = trainer.store_cycle(carry, chunk._replace(finite=jnp.array([True, False])))
     rows = TRAIN.steps_per_cycle * TRAIN.num_envs * SIM.n_vehicles
     assert np.asarray(stored.buffer.size).tolist() == [rows, 0]
     assert np.asarray(stored.buffer.position).tolist() == [rows, 0]
@@ -252,7 +261,7 @@ def test_the_device_epoch_equals_the_host_loop_of_cycles(trainer, reference, mon
     and cycle) trains to the same bits as the device epoch."""
     use_host_loop(monkeypatch)
     results, carry, _ = reference
-    looped, carry_looped = train(TRAIN, SIM, SAC_CFG, progress=False, trainer=trainer)
+    looped, carry_looped = train(RunSpec(TRAIN, SIM, SAC_CFG), progress=False, trainer=trainer)
     assert looped["scores"] == results["scores"]
     same_tree(carry_looped, carry)
 
@@ -264,7 +273,7 @@ def test_sac_learns_to_drive_one_vehicle_to_its_targets():
     sim_cfg = SimConfig(n_vehicles=1, n_laser=0)
     train_cfg = TrainConfig(cycles=60, num_envs=4, updates_per_cycle=50, eval_episodes=8,
                             checkpoint_every=0)
-    results, _ = train(train_cfg, sim_cfg, SACConfig(), progress=False)
+    results, _ = train(RunSpec(train_cfg, sim_cfg, SACConfig()), progress=False)
     naive = results["naive"]["reaches_per_episode"]
     assert naive > 3
     assert results["reaches_per_episode"] >= 0.8 * naive, results["scores"]
@@ -332,13 +341,14 @@ def test_golden_run(reference):
     golden.check("sac", reference[0])
 
 
-def test_train_hands_each_epoch_record_to_its_logger(trainer, tmp_path):
+def test_train_hands_eachepoch_record_to_its_logger(trainer, tmp_path):
     """One call per epoch, after its metrics.jsonl line, with that line's record and step =
     its cycles (`mfsjax.loggers`)."""
     calls = []
     logger = type("Fake", (), {"log": lambda self, record, step: calls.append((record, step)),
                                "close": lambda self, failed=False: None})()
-    train(TRAIN, SIM, SAC_CFG, run_dir=tmp_path, progress=False, trainer=trainer, logger=logger)
+    train(RunSpec(TRAIN, SIM, SAC_CFG), run_dir=tmp_path, progress=False, trainer=trainer,
+          logger=logger)
     lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [step for _, step in calls] == [2, 4, 6]
     assert [record for record, _ in calls] == lines

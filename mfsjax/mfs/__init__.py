@@ -15,9 +15,9 @@ Counting: every HF step simulated is an HF sample (the ones a rewind discards in
 cost simulator time too); every LF step a search spends, successful or not, is an LF sample.
 
 The modules: `config` (the settings), `state` (what the rollout carries, what crosses to the
-host), `stepping` (one HF step), `rollout` (a seed's device functions and the compiled,
-seed-vmapped chunk), `host` (the cycle's host loop and the searches), `explorers` (the
-methods' Explorers for the training loop).
+host), `stepping` (one HF step), `device` (a seed's device functions and the compiled,
+seed-vmapped chunk), and `host` (the cycle's host loop and the searches).
+The methods mfs and expert that train with it are `mfsjax.methods.mfs`.
 """
 
 from mfsjax.mfs.config import (
@@ -29,17 +29,7 @@ from mfsjax.mfs.config import (
     MFSConfig,
     check_mfs,
 )
-from mfsjax.mfs.explorers import expert_explorer, mfs_explorer
-from mfsjax.mfs.host import (
-    Solver,
-    compile_transfers,
-    decide,
-    fetch_paused,
-    no_decisions,
-    pending_mask,
-    run_cycle,
-)
-from mfsjax.mfs.rollout import (
+from mfsjax.mfs.device import (
     MFS,
     REACHED_AVERAGE,
     SeedRollout,
@@ -49,6 +39,15 @@ from mfsjax.mfs.rollout import (
     make_seed_rollout,
     paused_puzzles,
     resolve,
+)
+from mfsjax.mfs.host import (
+    Solver,
+    compile_transfers,
+    decide,
+    fetch_paused,
+    no_decisions,
+    pending_mask,
+    run_cycle,
 )
 from mfsjax.mfs.state import Decisions, Episodes, MFSState, Report, explore_sharding, rows_bucket
 from mfsjax.mfs.stepping import (
@@ -64,7 +63,7 @@ __all__ = [
     "FAILED_SEARCH", "LF_NEIGHBOURS", "MFS", "MFS_SEARCH", "REACHED_AVERAGE", "SEARCH_FADES",
     "SEARCH_WINDOWS", "Decisions", "Episodes", "MFSConfig", "MFSState", "Report", "RolloutSpec",
     "SeedRollout", "Solver", "can_step", "check_mfs", "compile_transfers", "decide",
-    "expert_explorer", "explore_sharding", "fetch_paused", "finish", "init_state", "make_mfs",
-    "make_seed_rollout", "mfs_explorer", "no_decisions", "paused_puzzles", "pending_mask",
+    "explore_sharding", "fetch_paused", "finish", "init_state", "make_mfs",
+    "make_seed_rollout", "no_decisions", "paused_puzzles", "pending_mask",
     "report", "resolve", "rows_bucket", "run_cycle", "search_gate", "search_probability", "step",
 ]

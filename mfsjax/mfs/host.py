@@ -18,7 +18,7 @@ import numpy as np
 
 from mfsjax import sim
 from mfsjax.mfs.config import MFSConfig
-from mfsjax.mfs.rollout import MFS
+from mfsjax.mfs.device import MFS
 from mfsjax.mfs.state import Decisions, rows_bucket
 from mfsjax.puzzle import PuzzleFlags, extract_puzzles, solve_many
 from mfsjax.rollout import TrainCarry
@@ -63,8 +63,8 @@ class Solver:
 
 def decide(mfs: MFS, solver: Solver | None, index: np.ndarray, puzzle: PuzzleFlags,
            expert_horizon: int) -> tuple[Decisions, dict, dict]:
-    """Host side: the puzzles of the paused environments `index` (S, K) (padding: E), solved
-    (mfs) or handed to the expert, as Decisions (S, K, ...), the chunk's counts per seed and
+    """Host side: the puzzles of the paused environments `index` (S, D) (padding: E), solved
+    (mfs) or handed to the expert, as Decisions (S, D, ...), the chunk's counts per seed and
     what its last search did per seed ("searched", "lf_steps")."""
     seeds = index.shape[0]
     decided = index < mfs.num_envs
@@ -100,7 +100,7 @@ def decide(mfs: MFS, solver: Solver | None, index: np.ndarray, puzzle: PuzzleFla
 
 
 def no_decisions(mfs: MFS, index: np.ndarray, n: int) -> Decisions:
-    """Decisions (S, K, ...) for the environments `index` (S, K) of n vehicles that rewind
+    """Decisions (S, D, ...) for the environments `index` (S, D) of n vehicles that rewind
     nothing and install no plan (host arrays, for `decide` to fill)."""
     seeds, rows = index.shape
     return Decisions(index=index, rewind=np.zeros((seeds, rows), bool),
@@ -121,8 +121,8 @@ def compile_transfers(mfs: MFS, carry: TrainCarry) -> TrainCarry:
 
 
 def fetch_paused(mfs: MFS, carry: TrainCarry, paused: np.ndarray):
-    """The rows of the environments `paused` (S, E) -> their index (S, K) (padding: E) and
-    their puzzles (S, K, ...) on the host; K is `rows_bucket` of the most paused in a seed."""
+    """The rows of the environments `paused` (S, E) -> their index (S, D) (padding: E) and
+    their puzzles (S, D, ...) on the host; D is `rows_bucket` of the most paused in a seed."""
     rows = rows_bucket(int(paused.sum(axis=1).max()), mfs.num_envs)
     index = np.full((paused.shape[0], rows), mfs.num_envs, np.int32)
     for s, envs in enumerate(paused):
@@ -147,7 +147,7 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
     """
     cycle_arg = jnp.int32(cycle)
     timings = Counter() if timings is None else timings
-    pending = None  # (index (S, K) of paused environments, their puzzles) not decided yet
+    pending = None  # (index (S, D) of paused environments, their puzzles) not decided yet
     last_lf = np.zeros(carry.key.shape[0], np.int64)  # the cycle's last search, per seed
     while True:
         carry, report = mfs.chunk(carry, cycle_arg, uniform, expert_params)
@@ -178,7 +178,7 @@ def run_cycle(mfs: MFS, solver: Solver | None, carry: TrainCarry, cycle: int, un
 
 
 def pending_mask(mfs: MFS, index: np.ndarray) -> np.ndarray:
-    """(S, E) bool: the environments of `fetch_paused`'s index (S, K)."""
+    """(S, E) bool: the environments of `fetch_paused`'s index (S, D)."""
     mask = np.zeros((index.shape[0], mfs.num_envs + 1), bool)
     mask[np.arange(index.shape[0])[:, None], index] = True
     return mask[:, :-1]
@@ -186,7 +186,7 @@ def pending_mask(mfs: MFS, index: np.ndarray) -> np.ndarray:
 
 def _decide_and_resolve(mfs: MFS, solver: Solver | None, carry: TrainCarry, pending,
                         tally: Tally, last_lf: np.ndarray, timings: Counter):
-    """Decide the pending puzzles (`fetch_paused`'s index (S, K) and PuzzleFlags) and dispatch
+    """Decide the pending puzzles (`fetch_paused`'s index (S, D) and PuzzleFlags) and dispatch
     the rewinds -> carry, tally; last_lf (S,) takes each seed's last search's LF steps."""
     started = time.perf_counter()
     decisions, counts, last = decide(mfs, solver, *pending, mfs.mfs_cfg.expert_horizon)

@@ -85,12 +85,12 @@ def explore_sharding(state: MFSState, mesh) -> MFSState:
 
 class Decisions(NamedTuple):
     """The host's answer for the paused environments of one seed, one row per decided
-    environment (K rows, a power of two; padding rows have index E and are dropped)."""
+    environment (D rows, a power of two; padding rows have index E and are dropped)."""
 
-    index: Array  # (K,) int32: the decided environments
-    rewind: Array  # (K,) bool: go back to the puzzle's t_start and follow the new plans
-    plan_action: Array  # (K, H, n, 2) the plans' actions (mfs; unused by expert)
-    plan_length: Array  # (K, n) int32 steps of each vehicle's plan, 0 for no plan
+    index: Array  # (D,) int32: the decided environments
+    rewind: Array  # (D,) bool: go back to the puzzle's t_start and follow the new plans
+    plan_action: Array  # (D, H, n, 2) the plans' actions (mfs; unused by expert)
+    plan_length: Array  # (D, n) int32 steps of each vehicle's plan, 0 for no plan
 
 
 def rows_bucket(count: int, num_envs: int) -> int:

@@ -18,7 +18,7 @@ from mfsjax.puzzle import History, PuzzleFlags, detect, following, mixed_action,
 from mfsjax.puzzle.mixer import step_plans
 
 
-def _pick(mask, new, old):
+def pick_envs(mask, new, old):
     """Per environment: new where mask (E,) else old, leaf by leaf (env axis first)."""
     return jax.tree.map(
         lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
@@ -103,8 +103,8 @@ def step(spec: RolloutSpec, loop, params, cycle, last_episode, expert_params):
     episodes = _write_episode(spec, state.episodes, state.episode % spec.rows, t, running,
                               next_obs, action, reward, info, from_plan, env_state.sim)
     state = _pause_and_count(spec, state, episodes, history, found, running, action, info)
-    return (count + proceed, _pick(running, next_state, env_state),
-            _pick(running, next_obs, obs), jnp.where(proceed, key, old_key), state)
+    return (count + proceed, pick_envs(running, next_state, env_state),
+            pick_envs(running, next_obs, obs), jnp.where(proceed, key, old_key), state)
 
 
 def _start_episodes(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs, may_start):
@@ -115,8 +115,8 @@ def _start_episodes(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs
     envs = jnp.arange(E)
     slot = (state.episode + 1) % spec.rows
     scene_state, scene_obs = jax.tree.map(lambda x: x[slot, envs], state.scenes)
-    env_state = _pick(may_start, scene_state, env_state)
-    obs = _pick(may_start, scene_obs, obs)
+    env_state = pick_envs(may_start, scene_state, env_state)
+    obs = pick_envs(may_start, scene_obs, obs)
     episode = state.episode + may_start
     ep = state.episodes
     ep = ep.replace(obs=ep.obs.at[episode % spec.rows, jnp.where(may_start, 0, T + 1),
@@ -141,7 +141,7 @@ def _act(spec: RolloutSpec, state: MFSState, env_state: EnvState, obs, params, e
         from_plan = following(state.plans)
         action = jnp.where(from_plan[..., None], spec.expert_act(expert_params, obs),
                            policy_action)
-    history = _pick(running, record(state.history, env_state.sim, env_state.t == 0),
+    history = pick_envs(running, record(state.history, env_state.sim, env_state.t == 0),
                     state.history)
     next_obs, next_state, reward, _, _, info = spec.env.step_many(
         jax.random.split(k_step, spec.num_envs), env_state, action)
@@ -203,9 +203,9 @@ def _pause_and_count(spec: RolloutSpec, state: MFSState, episodes: Episodes, his
     return state.replace(
         episodes=episodes, history=history, window_end=window_end,
         marked=state.marked & ~found.crashed,
-        plans=_pick(running, step_plans(plans, *handback), plans),
-        paused=state.paused | search, puzzle=_pick(search, flags, state.puzzle),
-        plans_before=_pick(search, (plans.step, plans.active), state.plans_before),
+        plans=pick_envs(running, step_plans(plans, *handback), plans),
+        paused=state.paused | search, puzzle=pick_envs(search, flags, state.puzzle),
+        plans_before=pick_envs(search, (plans.step, plans.active), state.plans_before),
         hf_steps=state.hf_steps + jnp.sum(running, dtype=jnp.int32),
         gated_out=state.gated_out + jnp.sum(
             jnp.where(found.candidate & ~search, components, 0), dtype=jnp.int32),

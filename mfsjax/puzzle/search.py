@@ -18,8 +18,8 @@ from typing import NamedTuple
 import numpy as np
 
 from mfsjax.puzzle.actions import ACTION_SETS, ACTIONS, INVERSE, combined_order
-from mfsjax.puzzle.frontier import solve_frontier
 from mfsjax.puzzle.lf import Expansion, child_state, crashes, expand_many
+from mfsjax.puzzle.vector_dfs import solve_frontier
 from mfsjax.puzzle.visited import state_key as _key
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.obstacles import make_obstacles
@@ -126,18 +126,18 @@ def solve_many(puzzles, cfg: SimConfig, t_multi: int = 2, t_max: int = 100,
     """`solve` of many puzzles, (pose (n, 3), target (n, 2)[, obstacles (m, 2) or None[, walls
     (segments, discs) or None]]) each
     with its own n (cfg's n_vehicles is ignored): the searches advance in lockstep as one
-    vectorised frontier (`mfsjax.puzzle.frontier`), a round of all of them a fixed number of
+    vectorised frontier (`mfsjax.puzzle.vector_dfs`), a round of all of them a fixed number of
     NumPy calls, so a chunk's thousands of puzzles cost tens of microseconds each. Each search
     takes the same steps as alone. With record=True (the trace), or fewer than FRONTIER_MIN
-    puzzles, the searches run as generators instead (`_solve_generators`), the same plans."""
+    puzzles, the searches run as generators instead (`solve_generators`), the same plans."""
     search = SearchConfig(t_multi=t_multi, t_max=t_max, **options)
-    parsed = [_parse(index, puzzle) for index, puzzle in enumerate(puzzles)]
+    parsed = [parse_puzzle(index, puzzle) for index, puzzle in enumerate(puzzles)]
     if search.record or len(parsed) < FRONTIER_MIN:
-        return _solve_generators(parsed, cfg, search)
+        return solve_generators(parsed, cfg, search)
     return [Plan(*fields, None) for fields in solve_frontier(parsed, cfg, search)]
 
 
-def _parse(index: int, puzzle) -> tuple:
+def parse_puzzle(index: int, puzzle) -> tuple:
     """(pose, target[, obstacles]) -> arrays (pose (n, 3), target (n, 2), obstacles (m, 2)),
     checked, in the dtype given: the frontier converts them to float64 in one copy per
     chunk, the generators one by one."""
@@ -156,7 +156,7 @@ def _parse(index: int, puzzle) -> tuple:
     return pose, target, obstacles[:, :2], walls
 
 
-def _solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Plan]:
+def solve_generators(puzzles, cfg: SimConfig, search: SearchConfig) -> list[Plan]:
     """The parsed puzzles' searches as `_search` generators, the nodes they expand in one
     round simulated by one `expand_many`: record=True's path, and the reference the frontier
     is tested against."""

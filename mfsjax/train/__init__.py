@@ -1,4 +1,5 @@
-"""The training loop of the paper's protocol for the methods sac, mfs and expert.
+"""The training loop of the paper's protocol for any registered method (`mfsjax.methods`:
+sac, mfs, expert, or yours).
 
 A cycle rolls out `steps_per_cycle` HF transitions in each of E environments, stores every
 vehicle's transition in the replay buffer and runs `updates_per_cycle` SAC updates; an epoch is
@@ -6,15 +7,15 @@ vehicle's transition in the replay buffer and runs `updates_per_cycle` SAC updat
 fixed set of scenes. A whole set of seeds trains in one process: every device function is
 vmapped over a leading seed axis, and seeds and environments are sharded over the local devices.
 
-The modules: `config` (the protocol's settings), `trainer` (the compiled pieces), `loop`
-(`train`, the host loop between them), `checkpoints` (checkpoints and resume), `reporting`
-(metrics records, results.json, plots).
+A run is one `RunSpec` (the protocol, simulator, SAC and MFS settings, checked together once).
+The modules: `config` (the protocol's settings), `spec` (the run), `trainer` (the compiled
+pieces), `loop` (`train`, the host loop between them), `checkpoints` (checkpoints and resume),
+`reporting` (metrics records, results.json, plots).
 """
 
 from mfsjax.train.checkpoints import CheckpointStore
-from mfsjax.train.config import METHODS, TrainConfig, check_compatible, level_config
+from mfsjax.train.config import TrainConfig, level_config
 from mfsjax.train.loop import (
-    EXPLORERS,
     Levels,
     make_levels,
     raise_if_nonfinite_actions,
@@ -23,6 +24,7 @@ from mfsjax.train.loop import (
     train,
 )
 from mfsjax.train.reporting import COUNTS, plot_scores, results, reward_settings
+from mfsjax.train.spec import RunSpec
 from mfsjax.train.trainer import (
     EVAL_SEED,
     CycleMetrics,
@@ -38,9 +40,9 @@ from mfsjax.train.trainer import (
 )
 
 __all__ = [
-    "COUNTS", "EVAL_SEED", "EXPLORERS", "METHODS", "CheckpointStore", "CycleMetrics",
-    "EvalMetrics", "EvalParams", "Levels", "TrainConfig", "Trainer", "carry_sharding",
-    "check_compatible", "eval_policy", "level_config", "make_evaluate", "make_levels",
+    "COUNTS", "EVAL_SEED", "CheckpointStore", "CycleMetrics", "EvalMetrics", "EvalParams",
+    "Levels", "RunSpec", "TrainConfig", "Trainer", "carry_sharding", "eval_policy",
+    "level_config", "make_evaluate", "make_levels",
     "make_trainer", "make_trainers", "plot_scores", "raise_if_nonfinite_actions",
     "raise_if_nonfinite_epoch", "raise_if_nonfinite_updates", "results", "reward_settings",
     "seed_keys", "train",

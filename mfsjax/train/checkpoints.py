@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 import json
 import os
@@ -16,12 +15,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from mfsjax import sim
 from mfsjax.rollout import TrainCarry
 from mfsjax.rundir import RunDirError, differences, write_atomic
-from mfsjax.sac import SACConfig
 from mfsjax.tally import Tally
-from mfsjax.train.config import TrainConfig
+from mfsjax.train.spec import RunSpec
 from mfsjax.train.trainer import Trainer, seed_keys
 
 
@@ -29,44 +26,24 @@ class CheckpointError(RunDirError):
     """No checkpoint could be restored, or one could not be written; one line."""
 
 
-def _restore_or_init(trainer: Trainer, train_cfg: TrainConfig, store, meta: dict,
-                     resume: bool) -> tuple[TrainCarry, list[dict], int, Tally]:
+def restore_or_init(trainer: Trainer, spec: RunSpec, store, meta: dict,
+                    resume: bool) -> tuple[TrainCarry, list[dict], int, Tally]:
     """A fresh carry, or with resume the newest checkpoint that restores, refused when it was
-    made with other settings -> carry, history (the epochs' records), epochs done, tally."""
-    carry = trainer.init(seed_keys(train_cfg))
+    made with other settings (`RunSpec.resume_view`) -> carry, history (the epochs' records),
+    epochs done, tally."""
+    seeds = spec.train.seeds
+    carry = trainer.init(seed_keys(spec.train))
     if not (resume and store.latest() is not None):
-        return carry, [], 0, Tally.zeros(train_cfg.seeds)
+        return carry, [], 0, Tally.zeros(seeds)
     carry, saved = store.restore(carry)
-    changed = differences(_resume_settings(saved["config"]), _resume_settings(meta["config"]))
+    changed = differences(spec.resume_view(saved["config"]), spec.resume_view(meta["config"]))
     if changed:
         raise RunDirError(f"resume=true: the run in {store.run_dir} has other settings: "
                           f"{'; '.join(changed)} (train.checkpoint_every, keep_checkpoints and, "
                           f"without a search gate or fidelity schedule, cycles may change)")
     history = saved["history"]
-    tally = Tally.from_record(history[-1]) if history else Tally.zeros(train_cfg.seeds)
+    tally = Tally.from_record(history[-1]) if history else Tally.zeros(seeds)
     return carry, history, saved["epoch"], tally
-
-
-def _config_record(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
-                   mfs_cfg) -> dict:
-    record = {"train": dataclasses.asdict(train_cfg), "sim": dataclasses.asdict(sim_cfg),
-              "agent": dataclasses.asdict(sac_cfg)}
-    if train_cfg.method != "sac":
-        record["mfs"] = dataclasses.asdict(mfs_cfg)
-    return json.loads(json.dumps(record))  # as it reads back from a checkpoint
-
-
-def _resume_settings(config: dict) -> dict:
-    """The settings a resumed run must share (how long and how often to save may change, but
-    not the cycles with a search gate, which fades over them)."""
-    mfs_cfg = config.get("mfs", {})
-    gated = mfs_cfg.get("search_decay", 0) > 0 and mfs_cfg.get("search_fade", "cycle") == "cycle"
-    scheduled = bool(config["train"].get("fidelity"))  # its levels end at fractions of cycles
-    free = ("checkpoint_every", "keep_checkpoints") + (() if gated or scheduled else ("cycles",))
-    train = {k: v for k, v in config["train"].items() if k not in free}
-    speed = ("workers", "parallel_min")  # how the searches run, not what they find
-    mfs = {k: v for k, v in mfs_cfg.items() if k not in speed}
-    return {**config, "train": train, **({"mfs": mfs} if "mfs" in config else {})}
 
 
 class CheckpointStore:
@@ -181,6 +158,6 @@ def _reason(error: Exception) -> str:
                                    if first else "")
 
 
-def _write_metrics(path: Path, history: list[dict]) -> None:
+def write_metrics(path: Path, history: list[dict]) -> None:
     """metrics.jsonl rewritten whole from the history: never an epoch twice, never half."""
     write_atomic(path, "".join(json.dumps(record) + "\n" for record in history))

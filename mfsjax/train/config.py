@@ -1,18 +1,12 @@
-"""The protocol's settings (`TrainConfig`, its fidelity schedule included) and the checks of
-settings that are valid alone but not together (`check_compatible`)."""
+"""The protocol's settings (`TrainConfig`, its fidelity schedule included)."""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 
-from mfsjax import fidelity, mfs, sim
-from mfsjax.mfs import MFSConfig
-from mfsjax.sac import SACConfig
-from mfsjax.validation import ConfigError, checker, is_int, is_real
-
-METHODS = ("sac", "mfs", "expert")
-
+from mfsjax import fidelity, methods, sim
+from mfsjax.validation import checker, is_int, is_real
 
 _check = checker("TrainConfig")
 
@@ -22,7 +16,7 @@ class TrainConfig:
     """The protocol (paper V.D: 1000 cycles of 100 HF transitions and 20 updates, evaluated
     every 10 cycles) and how a run is laid out: seeds, environments, checkpoints."""
 
-    method: str = "sac"  # one of METHODS; mfs and expert take their settings from MFSConfig
+    method: str = "sac"  # a registered method (`mfsjax.methods`): sac, mfs, expert, or yours
     seed: int = 0  # the seeds trained together are seed, seed + 1, ..., seed + seeds - 1
     seeds: int = 1
     cycles: int = 1000
@@ -41,7 +35,8 @@ class TrainConfig:
     empty_buffer_at_switch: bool = False  # a level switch starts from an empty replay buffer
 
     def __post_init__(self) -> None:
-        _check(self.method in METHODS, "method", self.method, f"one of {METHODS}")
+        _check(self.method in methods.names(), "method", self.method,
+               f"one of {methods.names()}")
         positive = ("seeds", "cycles", "steps_per_cycle", "eval_every", "eval_episodes",
                     "num_envs", "keep_checkpoints")
         for name in positive + ("seed", "updates_per_cycle", "checkpoint_every"):
@@ -76,18 +71,3 @@ class TrainConfig:
 def level_config(sim_cfg: sim.SimConfig, level: fidelity.Level) -> sim.SimConfig:
     """The simulator a level trains on: sim_cfg at the level's rays and sub-steps."""
     return sim_cfg.replace(n_laser=level.rays, substeps=level.substeps)
-
-
-def check_compatible(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
-                     mfs_cfg=None):
-    """Settings that are valid alone but not together (mfs_cfg: an MFSConfig, for mfs and
-    expert; None is the default one)."""
-    rows = train_cfg.steps_per_cycle * train_cfg.num_envs * sim_cfg.n_vehicles
-    if sac_cfg.buffer_size < rows:
-        raise ConfigError("SACConfig", "buffer_size", sac_cfg.buffer_size,
-                          f">= the rows one cycle stores (steps_per_cycle * num_envs * "
-                          f"n_vehicles = {rows})")
-    if train_cfg.method != "sac":
-        mfs.check_mfs(train_cfg.method, mfs_cfg or MFSConfig(), train_cfg.steps_per_cycle,
-                      sim_cfg.max_steps, sac_cfg.buffer_size, train_cfg.num_envs,
-                      sim_cfg.n_vehicles)

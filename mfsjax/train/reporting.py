@@ -25,8 +25,8 @@ def reward_settings(sim_cfg: sim.SimConfig) -> dict:
             "progress_coef": sim_cfg.progress_coef}
 
 
-def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_metrics,
-                  wall_time, counts: dict) -> dict:
+def epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_metrics,
+                 wall_time, counts: dict) -> dict:
     """One metrics.jsonl line; counts: the cumulative samples, puzzles and data cost."""
     score = np.asarray(eval_metrics.score).mean(axis=1)  # (S,)
     unshaped = np.asarray(eval_metrics.score_unshaped).mean(axis=1)
@@ -53,16 +53,16 @@ def _epoch_record(epoch, carry, train_cfg, eval_metrics, cycle_metrics, update_m
     }
 
 
-def _summary(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, trainer: Trainer,
-             history: list[dict], final: EvalMetrics, naive: EvalMetrics, costs: dict,
-             carry: TrainCarry, run_dir: Path | None) -> dict:
-    """results.json's content; with run_dir the final actors are saved there too."""
-    summary = {**results(train_cfg, sim_cfg, history, final, naive), "costs": costs,
-               "mesh": dict(trainer.mesh.shape)}
+def summary(spec, trainer: Trainer, history: list[dict], final: EvalMetrics,
+            naive: EvalMetrics, costs: dict, carry: TrainCarry, run_dir: Path | None) -> dict:
+    """results.json's content for the run `spec` (a `mfsjax.train.RunSpec`); with run_dir the
+    final actors are saved there too."""
+    out = {**results(spec.train, spec.sim, history, final, naive), "costs": costs,
+           "mesh": dict(trainer.mesh.shape)}
     if run_dir:
         score = np.asarray(final.score).mean(axis=1)  # (S,)
-        summary["actor"] = save_actors(run_dir, train_cfg.seed, carry.agent.actor_params, score)
-    return summary
+        out["actor"] = save_actors(run_dir, spec.train.seed, carry.agent.actor_params, score)
+    return out
 
 
 def results(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, history: list[dict],

@@ -1,6 +1,7 @@
 """The compiled pieces of one configuration (`make_trainer`; `make_trainers`, one per level of a
-fidelity schedule): pure jitted functions of a `TrainCarry` (`rollout_chunk`, `store_chunk`,
-`update_k`, `evaluate`), vmapped over the seeds and sharded over the local devices."""
+fidelity schedule): pure jitted functions of a `TrainCarry` (`rollout_cycle`, `store_cycle`,
+`update_k`, `evaluate`) and the method's exploration pieces (`Method.build`), vmapped over the
+seeds and sharded over the local devices."""
 
 from __future__ import annotations
 
@@ -12,10 +13,9 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mfsjax import fidelity, mfs, sim
+from mfsjax import fidelity, sim
 from mfsjax.devices import make_mesh
 from mfsjax.env import NavigationEnv
-from mfsjax.mfs import MFS, MFSConfig
 from mfsjax.rollout import (
     SEED_AXIS,
     ExploreParams,
@@ -24,9 +24,11 @@ from mfsjax.rollout import (
     carry_jit,
     explore_policy,
     make_policy_rollout,
+    store_seed,
 )
-from mfsjax.sac import SAC, SACConfig, buffer_add, buffer_init, make_sac
-from mfsjax.train.config import TrainConfig, check_compatible, level_config
+from mfsjax.sac import SAC, SACConfig, buffer_init, make_sac
+from mfsjax.train.config import TrainConfig, level_config
+from mfsjax.train.spec import RunSpec
 
 Array = Any
 EVAL_SEED = 7919  # the evaluation scenes: the same for every epoch, method and training seed
@@ -89,21 +91,23 @@ class Trainer(NamedTuple):
     sac: SAC
     env: NavigationEnv  # the training level's environment
     init: Callable  # keys (S, 2) -> TrainCarry
-    rollout_chunk: Callable  # carry, uniform (bool) -> carry, Trajectory (S, T, E, ...): a cycle
-    store_chunk: Callable  # carry, Trajectory -> carry with its transitions in the buffer
+    rollout_cycle: Callable  # carry, uniform (bool) -> carry, Trajectory (S, T, E, ...)
+    store_cycle: Callable  # carry, a cycle's Trajectory -> carry with it in the buffer
     update_k: Callable  # carry -> carry, UpdateMetrics (S, K)
     evaluate: Callable  # actor params (S, ...), naive (bool) -> EvalMetrics (S, episodes, ...)
     cycle_metrics: Callable  # Trajectory -> CycleMetrics (S,)
     shard: Callable  # carry -> the carry placed on the mesh
     mesh: Mesh
-    mfs: MFS | None = None  # the MFS rollout (methods mfs and expert), else None
+    spec: RunSpec  # the run it was made for
+    exploration: Any = None  # the method's compiled pieces (`Method.build`; mfs: the MFS rollout)
     # carry, empty (bool) -> carry entering this level: observations made at its rays, and the
     # replay buffer emptied where empty
     switch: Callable | None = None
 
 
-def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
-    """Seeds split over the mesh's seed axis; environments also over its env axis."""
+def carry_sharding(carry: TrainCarry, mesh: Mesh, explore=None) -> TrainCarry:
+    """Seeds split over the mesh's seed axis; environments also over its env axis; explore:
+    the shardings of carry.explore (`Method.state_sharding`)."""
     by_seed = NamedSharding(mesh, PartitionSpec("seed"))
     by_env = NamedSharding(mesh, PartitionSpec("seed", "env"))
     return TrainCarry(
@@ -111,19 +115,20 @@ def carry_sharding(carry: TrainCarry, mesh: Mesh) -> TrainCarry:
         buffer=jax.tree.map(lambda _: by_seed, carry.buffer),
         env_state=jax.tree.map(lambda _: by_env, carry.env_state),
         obs=by_env, key=by_seed, env_steps=by_seed,
-        explore=None if carry.explore is None else mfs.explore_sharding(carry.explore, mesh))
+        explore=explore)
 
 
 def _init_seed(env: NavigationEnv, sac: SAC, sac_cfg: SACConfig, num_envs: int,
-               mfs_rollout: MFS | None, key) -> TrainCarry:
-    """One seed's fresh carry: SAC's parameters, an empty buffer, E reset environments and,
-    for mfs and expert, the MFS rollout's state."""
+               init_explore: Callable, key) -> TrainCarry:
+    """One seed's fresh carry: SAC's parameters, an empty buffer, E reset environments and
+    the method's exploration state (init_explore(carry), None for none)."""
     key, k_agent, k_env = jax.random.split(key, 3)
     obs, env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
     carry = TrainCarry(agent=sac.init(k_agent),
                        buffer=buffer_init(sac_cfg.buffer_size, env.obs_dim, env.action_dim),
                        env_state=env_state, obs=obs, key=key, env_steps=jnp.int32(0))
-    return carry.replace(explore=mfs_rollout.seed.init(carry)) if mfs_rollout else carry
+    explore = init_explore(carry)
+    return carry if explore is None else carry.replace(explore=explore)
 
 
 def _rollout_seed(rollout: Callable, steps: int, carry: TrainCarry, uniform):
@@ -134,13 +139,6 @@ def _rollout_seed(rollout: Callable, steps: int, carry: TrainCarry, uniform):
     carry = carry.replace(env_state=env_state, obs=obs, key=key,
                           env_steps=carry.env_steps + steps)
     return carry, trajectory
-
-
-def _store_seed(carry: TrainCarry, trajectory: Trajectory) -> TrainCarry:
-    """One seed's trajectory's per-vehicle transitions appended to its replay buffer; none of
-    them when an action was not finite (trajectory.finite)."""
-    rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), trajectory.transitions)
-    return carry.replace(buffer=buffer_add(carry.buffer, rows, valid=trajectory.finite))
 
 
 def _update_seed(sac: SAC, updates: int, carry: TrainCarry):
@@ -179,34 +177,30 @@ def _one_seed(fn: Callable, in_axes) -> Callable:
     return run
 
 
-def make_trainers(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
-                  devices=None, mfs_cfg=None) -> tuple[Trainer, ...]:
+def make_trainers(spec: RunSpec, devices=None) -> tuple[Trainer, ...]:
     """One Trainer per level of the run's fidelity schedule (`TrainConfig.schedule`), a level
     that comes back sharing the earlier one's; the level-free pieces (init, store, updates,
-    the evaluation on sim_cfg) are the first level's, so each compiles once."""
-    schedule = train_cfg.schedule(sim_cfg)
+    the evaluation on spec.sim) are the first level's, so each compiles once."""
+    schedule = spec.train.schedule(spec.sim)
     made = {}
     for level in schedule:
         if level.name not in made:
-            trainer = make_trainer(train_cfg, sim_cfg, sac_cfg, devices, mfs_cfg, level)
+            trainer = make_trainer(spec, devices, level)
             if made:
                 first = next(iter(made.values()))
                 trainer = trainer._replace(
-                    sac=first.sac, init=first.init, store_chunk=first.store_chunk,
+                    sac=first.sac, init=first.init, store_cycle=first.store_cycle,
                     update_k=first.update_k, evaluate=first.evaluate,
                     cycle_metrics=first.cycle_metrics, shard=first.shard)
             made[level.name] = trainer
     return tuple(made[level.name] for level in schedule)
 
 
-def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACConfig,
-                 devices=None, mfs_cfg=None, level: fidelity.Level | None = None) -> Trainer:
-    """The trainer that trains at `level` (None: sim_cfg's own) and evaluates on sim_cfg;
-    mfs_cfg: the MFSConfig of methods mfs and expert (None: the default one)."""
-    check_compatible(train_cfg, sim_cfg, sac_cfg, mfs_cfg)
-    mfs_cfg = MFSConfig() if mfs_cfg is None else mfs_cfg
+def make_trainer(spec: RunSpec, devices=None, level: fidelity.Level | None = None) -> Trainer:
+    """The trainer that trains at `level` (None: spec.sim's own) and evaluates on spec.sim."""
+    train_cfg, sim_cfg, method = spec.train, spec.sim, spec.method
     env = NavigationEnv(sim_cfg if level is None else level_config(sim_cfg, level))
-    sac = make_sac(sac_cfg, env.obs_dim, env.action_dim)
+    sac = make_sac(spec.sac, env.obs_dim, env.action_dim)
     seed_axis = SEED_AXIS if train_cfg.seeds > 1 else None  # one seed runs unbatched
     rollout = make_policy_rollout(env, explore_policy(sac), train_cfg.steps_per_cycle,
                                   seed_axis)
@@ -214,32 +208,35 @@ def make_trainer(train_cfg: TrainConfig, sim_cfg: sim.SimConfig, sac_cfg: SACCon
                                  train_cfg.eval_episodes, seed_axis)
     mesh = make_mesh(train_cfg.seeds, train_cfg.num_envs, devices)
     num_envs, n = train_cfg.num_envs, sim_cfg.n_vehicles
-    # the MFS functions constrain their carry like the others (`sharding` is set below)
-    mfs_rollout = _make_mfs(train_cfg, env, sac, mfs_cfg,
-                            lambda carry: jax.lax.with_sharding_constraint(carry, sharding))
+    # the method's functions constrain their carry like the others (`sharding` is set below)
+    exploration = method.build(spec, env, sac,
+                               lambda carry: jax.lax.with_sharding_constraint(carry, sharding))
+    init_explore = functools.partial(method.init_state, exploration)
     # traced once: the shapes give the sharding, and `init` below calls the same jitted function
-    init_seeds = jax.jit(jax.vmap(functools.partial(_init_seed, env, sac, sac_cfg, num_envs,
-                                                    mfs_rollout)))
+    init_seeds = jax.jit(jax.vmap(functools.partial(_init_seed, env, sac, spec.sac, num_envs,
+                                                    init_explore)))
     abstract = init_seeds.eval_shape(jax.ShapeDtypeStruct((train_cfg.seeds, 2), jnp.uint32))
-    sharding = carry_sharding(abstract, mesh)
+    explore = (None if abstract.explore is None
+               else method.state_sharding(exploration, abstract.explore, mesh))
+    sharding = carry_sharding(abstract, mesh, explore)
     constrain = lambda carry: jax.lax.with_sharding_constraint(carry, sharding)
     seeded = functools.partial(_seeded, constrain, seed_axis)
     episodes = num_envs * n * train_cfg.steps_per_cycle / sim_cfg.max_steps
     return Trainer(
         sac=sac, env=env,
         init=jax.jit(lambda keys: constrain(init_seeds(keys))),
-        rollout_chunk=seeded(functools.partial(_rollout_seed, rollout,
+        rollout_cycle=seeded(functools.partial(_rollout_seed, rollout,
                                                train_cfg.steps_per_cycle), in_axes=(0, None)),
         # vmapped even over one seed: unbatched (`_one_seed`), XLA copied the whole buffer
         # instead of writing it in place (0.67 s against 0.10 s a store at E = 1024, one core)
-        store_chunk=carry_jit(jax.vmap(_store_seed), constrain),
+        store_cycle=carry_jit(jax.vmap(store_seed), constrain),
         update_k=seeded(functools.partial(_update_seed, sac, train_cfg.updates_per_cycle)),
         evaluate=seeded(lambda actor, naive: evaluate_one(EvalParams(actor, naive)),
                         carry_out=False, in_axes=(0, None)),
         cycle_metrics=seeded(functools.partial(_cycle_metrics_seed, episodes),
                              carry_out=False),
         shard=lambda carry: jax.device_put(carry, sharding),
-        mesh=mesh, mfs=mfs_rollout,
+        mesh=mesh, spec=spec, exploration=exploration,
         switch=carry_jit(jax.vmap(functools.partial(_switch_seed, env), in_axes=(0, None)),
                          constrain))
 
@@ -251,16 +248,6 @@ def _switch_seed(env: NavigationEnv, carry: TrainCarry, empty) -> TrainCarry:
     buffer = carry.buffer.replace(position=jnp.where(empty, 0, carry.buffer.position),
                                   size=jnp.where(empty, 0, carry.buffer.size))
     return carry.replace(obs=obs, buffer=buffer)
-
-
-def _make_mfs(train_cfg: TrainConfig, env: NavigationEnv, sac: SAC, mfs_cfg: MFSConfig,
-              constrain: Callable) -> MFS | None:
-    """The compiled MFS rollout of methods mfs and expert; None for sac."""
-    if train_cfg.method == "sac":
-        return None
-    return mfs.make_mfs(env, explore_policy(sac), mfs_cfg, train_cfg.num_envs, sac,
-                        expert=train_cfg.method == "expert", cycles=train_cfg.cycles,
-                        constrain=constrain, store=_store_seed)
 
 
 def seed_keys(train_cfg: TrainConfig):

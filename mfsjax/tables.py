@@ -1,4 +1,6 @@
-"""Plain-text tables the experiments and benchmarks print."""
+"""Plain-text tables the experiments and benchmarks print: markdown tables of string cells and
+the number format their cells share. A helper, not an experiment: it lives in the library,
+which the experiments and the benchmarks both import (a benchmark imports no experiment)."""
 
 
 def markdown_table(header: list[str], lines: list[list[str]]) -> str:

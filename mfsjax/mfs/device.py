@@ -16,7 +16,7 @@ from mfsjax import sim
 from mfsjax.env import EnvState, NavigationEnv
 from mfsjax.mfs.config import MFSConfig
 from mfsjax.mfs.state import Decisions, Episodes, MFSState
-from mfsjax.mfs.stepping import RolloutSpec, _pick, can_step, report, step
+from mfsjax.mfs.stepping import RolloutSpec, can_step, pick_envs, report, step
 from mfsjax.puzzle import PlanBuffer, PuzzleFlags, init_history, init_plans
 from mfsjax.rollout import ExploreParams, TrainCarry, Trajectory, carry_jit
 from mfsjax.sac import SAC, Transition, buffer_add
@@ -33,7 +33,7 @@ class SeedRollout(NamedTuple):
     step: Callable  # loop, ExploreParams, cycle, last_episode, expert_params -> loop
     report: Callable  # loop, cycle, last_episode -> Report
     resolve: Callable  # carry, Decisions -> carry
-    paused_puzzles: Callable  # carry, (K,) env index -> PuzzleFlags (K, ...)
+    paused_puzzles: Callable  # carry, (D,) env index -> PuzzleFlags (D, ...)
     finish: Callable  # carry, cycle -> carry, Trajectory, counts
 
 
@@ -104,8 +104,8 @@ def resolve(spec: RolloutSpec, carry: TrainCarry, decisions: Decisions) -> Train
                                       active=jnp.ones((E, n), bool), obstacles=puzzle.obstacles),
                      t=puzzle.t_start)
     carry = carry.replace(
-        env_state=_pick(rewind, start, carry.env_state),
-        obs=_pick(rewind, state.episodes.obs[row, puzzle.t_start, jnp.arange(E)], carry.obs))
+        env_state=pick_envs(rewind, start, carry.env_state),
+        obs=pick_envs(rewind, state.episodes.obs[row, puzzle.t_start, jnp.arange(E)], carry.obs))
     length = scatter(jnp.zeros((E, n), jnp.int32), decisions.plan_length)
     plans = PlanBuffer(action=scatter(state.plans.action, decisions.plan_action),
                        length=length, step=jnp.zeros_like(length), active=length > 0)
@@ -113,7 +113,7 @@ def resolve(spec: RolloutSpec, carry: TrainCarry, decisions: Decisions) -> Train
     state = state.replace(
         history=state.history.replace(t=jnp.where(rewind, puzzle.t_start - 1,
                                                   state.history.t)),
-        plans=_pick(rewind, plans, state.plans),
+        plans=pick_envs(rewind, plans, state.plans),
         history_valid_from=jnp.where(rewind, puzzle.t_start, state.history_valid_from),
         window_end=jnp.where(window, puzzle.t, state.window_end),
         paused=state.paused & ~decided)
@@ -121,7 +121,7 @@ def resolve(spec: RolloutSpec, carry: TrainCarry, decisions: Decisions) -> Train
 
 
 def paused_puzzles(spec: RolloutSpec, carry: TrainCarry, index) -> PuzzleFlags:
-    """The puzzles of the environments `index` (K,) (padding: E), for the host to fetch."""
+    """The puzzles of the environments `index` (D,) (padding: E), for the host to fetch."""
     spec.traces[f"paused_puzzles/{index.shape[0]}"] += 1
     return jax.tree.map(lambda x: jnp.take(x, index, axis=0, mode="clip"), carry.explore.puzzle)
 
@@ -167,8 +167,8 @@ def _retry(carry: TrainCarry, retry) -> tuple[TrainCarry, MFSState]:
     state = state.replace(
         history=state.history.replace(t=jnp.where(retry, puzzle.t - 1, state.history.t)),
         plans=plans, marked=state.marked | (per_vehicle & (puzzle.component >= 0)))
-    carry = carry.replace(env_state=_pick(retry, back, carry.env_state),
-                          obs=_pick(retry, at_t(state.episodes.obs), carry.obs))
+    carry = carry.replace(env_state=pick_envs(retry, back, carry.env_state),
+                          obs=pick_envs(retry, at_t(state.episodes.obs), carry.obs))
     return carry, state
 
 
@@ -197,8 +197,8 @@ class MFS(NamedTuple):
     seed: SeedRollout  # the per-seed functions (TrainCarry.explore comes from seed.init)
     init: Callable  # carry -> MFSState (S, ...)
     chunk: Callable  # carry, cycle, uniform, expert -> carry, Report (S, ...)
-    resolve: Callable  # carry, Decisions (S, K, ...) -> carry
-    paused_puzzles: Callable  # carry, (S, K) env index -> PuzzleFlags (S, K, ...)
+    resolve: Callable  # carry, Decisions (S, D, ...) -> carry
+    paused_puzzles: Callable  # carry, (S, D) env index -> PuzzleFlags (S, D, ...)
     finish: Callable  # carry, cycle -> carry, Trajectory (S, T, E, ...), counts
     finish_stored: Callable | None  # finish with the store in it (`Explorer.stores`)
     mfs_cfg: MFSConfig
