@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mfsjax import sim
-from mfsjax.env import NavigationEnv
+from mfsjax.env import NavigationEnv, respawn_many
 from mfsjax.sim import layouts
 from mfsjax.sim.gridmap import grid_segments, load_grid
 from mfsjax.sim.obstacles import clearance, make_obstacles, with_obstacles
@@ -176,13 +176,14 @@ def test_a_png_map_reads_as_you_see_it(tmp_path):
     assert grid.shape == (3, 4) and grid[2, 3] == 1 and grid.sum() == 1
 
 
+TWO_ROOMS = str(Path(__file__).parent / "data" / "two_rooms.npy")  # joined below y = -2
+
 SCENES = {
     "bottleneck": dict(scene="bottleneck", n_vehicles=4),
     "intersection": dict(scene="intersection", n_vehicles=4, door_width=1.0),
     "obstacles": dict(scene="obstacles", n_vehicles=3, n_maps=4),
     "grid": dict(scene="grid", n_vehicles=3, arena_half_size=5.5, n_maps=4),
-    "map": dict(scene="map", n_vehicles=3, arena_half_size=4.0,
-                map_path=str(Path(__file__).parent / "data" / "two_rooms.npy")),
+    "map": dict(scene="map", n_vehicles=3, arena_half_size=4.0, map_path=TWO_ROOMS),
 }
 
 
@@ -270,6 +271,71 @@ def test_a_map_with_no_room_joined_up_is_an_error(tmp_path):
     with pytest.raises(ConfigError, match=r"SimConfig.map_path=.* allowed 0 \(free\) and 1"):
         np.save(tmp_path / "bad.npy", np.full((5, 5), 3))
         sim.SimConfig(scene="map", map_path=str(tmp_path / "bad.npy"))
+
+
+GIVEN = np.array([[-2.5, -2.5, 1.5, 2.5], [-2.5, 2.5, 2.5, -2.5], [-1.0, 0.0, 2.5, 0.0]])
+
+
+def given_cfg(path, **changes):
+    return sim.SimConfig(**{**SCENES["map"], "n_laser": 8, "obs_laser_dim": 8,
+                            "starts_path": str(path), **changes})
+
+
+def test_given_starts_and_targets_are_where_vehicles_start_shuttle_and_respawn(tmp_path):
+    np.savetxt(tmp_path / "given.csv", GIVEN, delimiter=",")
+    cfg = given_cfg(tmp_path / "given.csv")
+    start, target = GIVEN[:, :2], GIVEN[:, 2:]
+    states = jax.vmap(lambda key: sim.reset(key, cfg))(jax.random.split(jax.random.PRNGKey(0), 4))
+    np.testing.assert_allclose(states.pose[..., :2], np.broadcast_to(start, (4, 3, 2)))
+    np.testing.assert_allclose(states.target, np.broadcast_to(target, (4, 3, 2)))
+    # vehicle 0 arrives and is sent back to its start; vehicle 1 crashes on its way out and is
+    # put back at its start; vehicle 2 crashes on its way back (its target is its start) and is
+    # put at the far end, its given target
+    state = jax.tree.map(lambda x: x[0], states)
+    state = state.replace(pose=state.pose.at[:, :2].set(
+        np.array([target[0], (0.0, -2.5), (-1.5, -2.5)])), target=state.target.at[2].set(start[2]))
+    respawn = jax.jit(lambda s, crashed, arrived: jax.tree.map(
+        lambda x: x[0], respawn_many(jax.random.split(jax.random.PRNGKey(1), 1),
+                                     jax.tree.map(lambda x: x[None], s), crashed[None],
+                                     arrived[None], cfg)))
+    after = respawn(state, np.array([False, True, True]), np.array([True, False, False]))
+    np.testing.assert_allclose(after.target[0], start[0])  # back to where it started
+    np.testing.assert_allclose(after.pose[1, :2], start[1])
+    np.testing.assert_allclose(after.pose[2, :2], target[2])  # the far end from its target
+    # a given point another vehicle blocks falls back to a free random one
+    blocked = state.replace(pose=state.pose.at[0, :2].set(start[1] + 0.1))
+    after = respawn(blocked, np.array([False, True, False]), np.array([False, False, False]))
+    moved = np.asarray(after.pose[1, :2])
+    assert np.hypot(*(moved - start[1])) > 0.1
+    assert np.hypot(*(moved - np.asarray(blocked.pose[0, :2]))) >= sim.scenes.spawn_gap(cfg)
+    obstacles = sim.to_numpy(after).obstacles
+    assert clearance(moved[:1], moved[1:], obstacles, np)[0] > cfg.vehicle_radius
+
+
+@pytest.mark.parametrize("rows,changes,message", [
+    (GIVEN[:, :3], {}, r"an existing .npy, .csv or .txt file of 3 rows .* shape \(3, 3\)"),
+    (np.vstack([[0.5, 0.0, 2.5, 0.0], GIVEN[1:]]), {}, r"vehicle 0's start \(0.5, 0\) is not"),
+    (np.vstack([GIVEN[:2], [[-2.5, -2.0, 2.5, 0.0]]]), {},
+     r"starts spawn_gap = 0.6 m apart: vehicles 0 and 2 are 0.5 m apart"),
+    (np.vstack([GIVEN[:2], [[-1.0, 0.0, -1.2, 0.0]]]), {},
+     r"each target min_target_distance = 0.6 m or more from its start: vehicle 2's is 0.2 m"),
+    (GIVEN, {"scene": "obstacles", "n_maps": 1, "map_path": ""},
+     r"'' unless scene is one of"),
+])
+def test_given_starts_that_cannot_work_are_one_line_errors(tmp_path, rows, changes, message):
+    np.save(tmp_path / "given.npy", rows)
+    pattern = f"SimConfig.starts_path=.* is invalid: allowed .*{message}"
+    with pytest.raises(ConfigError, match=pattern):
+        given_cfg(tmp_path / "given.npy", **changes)
+
+
+def test_given_points_with_no_free_path_between_them_are_an_error(tmp_path):
+    grid = np.load(TWO_ROOMS)
+    grid[1, :] = 1  # close the passage: two rooms with no way between them
+    np.save(tmp_path / "closed.npy", grid)
+    np.save(tmp_path / "given.npy", GIVEN)
+    with pytest.raises(ConfigError, match=r"joined to each other by a free path: vehicle \d"):
+        given_cfg(tmp_path / "given.npy", map_path=str(tmp_path / "closed.npy"))
 
 
 def _door_puzzles(count, seed=0):

@@ -47,6 +47,8 @@ def test_config_errors_keep_their_message():
 @pytest.mark.parametrize("override, message", [
     ("sim.door_width=0.3", "SimConfig.door_width=0.3 is invalid: allowed > 2 vehicle_radius"),
     ("sim.n_vehicles=90", "SimConfig.n_vehicles=90 is invalid: allowed fewer vehicles"),
+    ("sim.starts_path=nope.csv", "SimConfig.starts_path='nope.csv' is invalid: allowed an "
+     "existing .npy, .csv or .txt file of 6 rows"),
 ])
 def test_a_scene_that_cannot_work_is_one_line_and_exit_2(override, message, tmp_path):
     done = subprocess.run([sys.executable, "-m", "experiments.run", "experiment=demo",

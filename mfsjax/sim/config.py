@@ -51,6 +51,7 @@ class SimConfig:
     grid_size: int = 11  # grid: a JaxNav-style map of grid_size^2 cells of 1 m
     grid_fill: float = 0.3  # grid: wall cells inside the border, at most this share
     map_path: str = ""  # map: an occupancy grid (.npy 0/1, or an image, dark = wall), 1 m cells
+    starts_path: str = ""  # one-map scenes: given starts and targets (layouts.load_starts)
     n_maps: int = 64  # obstacles, grid: random maps in the scene's pool
     scene_seed: int = 0  # the maps' random seed (fixed: every run sees the same pool)
     progress: str = "euclid"  # shaping by straight-line distance, or "geodesic" (around walls)
@@ -106,6 +107,9 @@ class SimConfig:
         if self.scene == "map":
             _check(bool(self.map_path), "map_path", self.map_path,
                    "a .npy or .png file for scene='map'")
+        _check(isinstance(self.starts_path, str) and (not self.starts_path
+                                                      or self.scene in ONE_MAP),
+               "starts_path", self.starts_path, f"'' unless scene is one of {ONE_MAP}")
         _check(self.progress in PROGRESS, "progress", self.progress, f"one of {PROGRESS}")
         _check(is_real(self.waypoint_lookahead) and self.waypoint_lookahead >= 0,
                "waypoint_lookahead", self.waypoint_lookahead, "metres >= 0 (0: the target)")
@@ -121,9 +125,15 @@ class SimConfig:
                    f"a map of at most {geodesic.MAX_CELLS} planning cells of "
                    f"{geodesic.PLAN_CELL} m (this one has {cells})")
         try:
-            layouts.layout(self)
+            layout = layouts.layout(self)
         except layouts.SceneError as error:
             raise ConfigError("SimConfig", error.field, error.value, error.allowed) from None
+        if layout is not None and layout.given is not None:
+            way = [math.dist(*pair) for pair in layout.given]
+            i = min(range(len(way)), key=way.__getitem__)
+            _check(way[i] >= self.min_target_distance, "starts_path", self.starts_path,
+                   f"each target min_target_distance = {self.min_target_distance} m or more "
+                   f"from its start: vehicle {i}'s is {way[i]:.3g} m from it")
 
     @property
     def turning_radius(self) -> float:

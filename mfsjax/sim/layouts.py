@@ -14,6 +14,8 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage
@@ -47,6 +49,7 @@ class Layout:
     spawn_count: np.ndarray  # (P, R) int32: how many of the L are real
     jitter: float  # a spawn is a point moved by up to this much along each axis
     regions: str  # "one", "halves" (x < 0, x >= 0) or "arms" (east, north, west, south)
+    given: np.ndarray | None = None  # (n, 2, 2): each vehicle's given start and target
 
     @property
     def n_regions(self) -> int:
@@ -74,15 +77,15 @@ def scene_key(cfg) -> tuple:
     """The fields of a SimConfig that fix its scene's layout (not its fidelity)."""
     return (cfg.scene, cfg.n_vehicles, cfg.vehicle_radius, cfg.arena_half_size, cfg.door_width,
             cfg.obstacle_density, cfg.grid_size, cfg.grid_fill, cfg.map_path, cfg.n_maps,
-            cfg.scene_seed)
+            cfg.scene_seed, cfg.starts_path)
 
 
 SCENE_FIELDS = {  # the SimConfig fields each scene reads, beyond the vehicles and the arena
     "open": ("walls",), "obstacles": ("walls", "obstacle_density", "n_maps", "scene_seed"),
     "grid": ("grid_size", "grid_fill", "n_maps", "scene_seed"),
-    "bottleneck": ("door_width", "progress", "waypoint_lookahead"),
-    "intersection": ("door_width", "progress", "waypoint_lookahead"),
-    "map": ("map_path", "progress", "waypoint_lookahead")}
+    "bottleneck": ("door_width", "starts_path", "progress", "waypoint_lookahead"),
+    "intersection": ("door_width", "starts_path", "progress", "waypoint_lookahead"),
+    "map": ("map_path", "starts_path", "progress", "waypoint_lookahead")}
 
 
 def scene_record(cfg) -> dict:
@@ -100,7 +103,7 @@ def layout(cfg) -> Layout | None:
 def build_layout(key: tuple) -> Layout:
     """The layout of a `scene_key`, built once per key."""
     (scene, n, radius, half, door, density, grid_size, fill, map_path, n_maps,
-     seed) = key
+     seed, starts_path) = key
     setting = dict(n=n, radius=radius, bounds=(half, half))
     regions = {"bottleneck": "halves", "intersection": "arms"}.get(scene, "one")
     rng = np.random.default_rng(seed)
@@ -121,12 +124,14 @@ def build_layout(key: tuple) -> Layout:
         else:
             (segments, discs), solid = _intersection(half, door), _in_corners(door / 2)
             field, value = "door_width", door
-        spawn = _spawn_points(segments, discs, solid, regions, setting, rng)
+        area = _free_area(segments, discs, solid, setting)
+        spawn = None if area is None else _spawn_points(area, regions, setting, rng)
         if spawn is None:
             raise SceneError("n_vehicles", n, f"fewer vehicles: the free space of scene="
                              f"{scene!r} ({field}={value!r}) does not hold {n} spawn_gap apart "
                              f"in every region")
         maps = [(segments, discs, spawn)]
+        given = _given(starts_path, area, setting) if starts_path else None
     else:
         maps = []
         for _ in range(MAX_TRIES * n_maps):
@@ -136,7 +141,8 @@ def build_layout(key: tuple) -> Layout:
             else:
                 grid = random_grid(rng, grid_size, fill)
                 (segments, discs), solid = _grid_map(grid), _in_grid_walls(grid)
-            spawn = _spawn_points(segments, discs, solid, regions, setting, rng)
+            area = _free_area(segments, discs, solid, setting)
+            spawn = None if area is None else _spawn_points(area, regions, setting, rng)
             if spawn is not None:
                 maps.append((segments, discs, spawn))
             if len(maps) == n_maps:
@@ -146,10 +152,11 @@ def build_layout(key: tuple) -> Layout:
                             else ("grid_fill", fill))
             raise SceneError(field, value, f"a sparser map: {MAX_TRIES * n_maps} random maps "
                              f"gave {len(maps)} of {n_maps} with room for {n} vehicles")
-    return _pad(maps, regions, _plan_step(max(setting["bounds"])) / 2)
+        given = None
+    return _pad(maps, regions, _plan_step(max(setting["bounds"])) / 2, given)
 
 
-def _pad(maps, regions: str, jitter: float) -> Layout:
+def _pad(maps, regions: str, jitter: float, given) -> Layout:
     width = lambda rows: max(1, max(len(r) for r in rows))
     m, k = width([s for s, _, _ in maps]), width([d for _, d, _ in maps])
     n_regions = len(maps[0][2])
@@ -165,7 +172,7 @@ def _pad(maps, regions: str, jitter: float) -> Layout:
         out["discs"][i, :len(discs)], out["disc_mask"][i, :len(discs)] = discs, True
         for g, points in enumerate(spawn):
             out["spawn"][i, g, :len(points)], out["spawn_count"][i, g] = points, len(points)
-    return Layout(jitter=jitter, regions=regions, **out)
+    return Layout(jitter=jitter, regions=regions, given=given, **out)
 
 
 def _plan_step(half: float) -> float:
@@ -173,11 +180,20 @@ def _plan_step(half: float) -> float:
     return 0.05 if half <= 3 else 0.1
 
 
-def _spawn_points(segments, discs, solid, regions: str, setting: dict, rng):
-    """Per region, the free planning points of the largest connected free area (at most
-    SPAWN_POINTS each), or None when some region cannot hold its vehicles spawn_gap apart.
+class FreeArea(NamedTuple):
+    """The planning grid of one map and its largest connected free region."""
+
+    x: np.ndarray  # (rows, columns) planning points, rows = y
+    y: np.ndarray
+    keep: np.ndarray  # bool: free for a vehicle's disc (with the jitter's margin) and joined up
+    step: float
+
+
+def _free_area(segments, discs, solid, setting: dict) -> FreeArea | None:
+    """The planning points where a vehicle's disc, moved by up to the jitter, clears every
+    obstacle and no wall holds it, kept to the largest connected region (None: no free point).
     solid(x, y) -> bool marks the points inside walls (None: nowhere)."""
-    (hx, hy), radius, n = setting["bounds"], setting["radius"], setting["n"]
+    (hx, hy), radius = setting["bounds"], setting["radius"]
     step = _plan_step(max(hx, hy))
     x, y = np.meshgrid(np.arange(-hx + radius + step / 2, hx - radius, step),
                        np.arange(-hy + radius + step / 2, hy - radius, step))  # rows = y
@@ -190,10 +206,16 @@ def _spawn_points(segments, discs, solid, regions: str, setting: dict, rng):
     if count == 0:
         return None
     largest = 1 + np.argmax(ndimage.sum(free, labels, index=np.arange(1, count + 1)))
-    keep = labels == largest
-    px, py = x[keep], y[keep]
+    return FreeArea(x, y, labels == largest, step)
+
+
+def _spawn_points(area: FreeArea, regions: str, setting: dict, rng):
+    """Per region, the free points of the largest connected free area (at most SPAWN_POINTS
+    each), or None when some region cannot hold its vehicles spawn_gap apart."""
+    radius, n = setting["radius"], setting["n"]
+    px, py = area.x[area.keep], area.y[area.keep]
     region = region_of(px, py, regions)
-    jitter = step / 2
+    jitter = area.step / 2
     corners = [region_of(px + sx * jitter, py + sy * jitter, regions)
                for sx in (-1, 1) for sy in (-1, 1)]
     # a spawn stays in its point's region wherever the jitter moves it
@@ -220,6 +242,56 @@ def _packs(points: np.ndarray, need: int, gap: float) -> int:
             if len(kept) >= need:
                 break
     return len(kept)
+
+
+STARTS_ALLOWED = ("an existing .npy, .csv or .txt file of {n} rows x, y, target_x, target_y "
+                  "(metres, the map centred at the origin; n_vehicles={n})")
+
+
+def load_starts(path: str, n: int) -> np.ndarray:
+    """Given starts and targets from a `.npy` array or a text file (commas or spaces) of n rows
+    x, y, target_x, target_y: an (n, 2, 2) array, [i, 0] vehicle i's start, [i, 1] its target."""
+    allowed = STARTS_ALLOWED.format(n=n)
+    file = Path(path)
+    if not file.is_file() or file.suffix not in (".npy", ".csv", ".txt"):
+        raise SceneError("starts_path", path, allowed)
+    try:
+        rows = (np.load(file) if file.suffix == ".npy"
+                else np.loadtxt(file, delimiter="," if file.suffix == ".csv" else None, ndmin=2))
+        rows = np.asarray(rows, dtype=np.float64)
+    except ValueError:
+        raise SceneError("starts_path", path, allowed) from None
+    if rows.shape != (n, 4) or not np.isfinite(rows).all():
+        raise SceneError("starts_path", path, f"{allowed}: this one has shape {rows.shape}")
+    return rows.reshape(n, 2, 2)
+
+
+def _given(path: str, area: FreeArea, setting: dict) -> np.ndarray:
+    """The given starts and targets, checked: each in the largest free area (so each start is
+    joined to its target by a free path on the planning grid), starts and targets spawn_gap
+    apart among themselves."""
+    n, gap = setting["n"], 3 * setting["radius"]
+    given = load_starts(path, n)
+    rows, columns = area.keep.shape
+    for i, kind in np.ndindex(n, 2):
+        x, y = given[i, kind]
+        column = int(round((x - area.x[0, 0]) / area.step))
+        row = int(round((y - area.y[0, 0]) / area.step))
+        inside = 0 <= row < rows and 0 <= column < columns and area.keep[row, column]
+        if not inside:
+            name = ("start", "target")[kind]
+            raise SceneError("starts_path", path, f"points in the map's largest free area, "
+                             f"clear of every wall by the vehicle's radius and joined to each "
+                             f"other by a free path: vehicle {i}'s {name} ({x:g}, {y:g}) is not")
+    for kind, name in enumerate(("starts", "targets")):
+        points = given[:, kind]
+        apart = np.hypot(*(points[:, None] - points[None]).transpose(2, 0, 1))
+        apart[np.arange(n), np.arange(n)] = np.inf
+        i, j = np.unravel_index(np.argmin(apart), apart.shape)
+        if apart[i, j] < gap:
+            raise SceneError("starts_path", path, f"{name} spawn_gap = {gap:g} m apart: "
+                             f"vehicles {i} and {j} are {apart[i, j]:.3g} m apart")
+    return given
 
 
 def _box(x1, y1, x2, y2) -> list:

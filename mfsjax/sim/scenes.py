@@ -37,7 +37,11 @@ def place_points(key, points, placed, min_dist, cfg: SimConfig, anchor=None, anc
     this call) and, when `anchor` (n, 2) is given, anchor_dist from its own anchor. The first
     of N_CANDIDATES candidates that fits is taken, else the one with the most room. Candidates
     are uniform in the open arena, else free points of map `map_id` of the scene, in the region
-    across from the anchor (without one, point i's region is i modulo the regions).
+    across from the anchor (without one, point i's region is i modulo the regions). With given
+    starts and targets (`cfg.starts_path`), point i's first candidate is its start, or with an
+    anchor the one of its start and target farther from the anchor: reset puts each vehicle at
+    its start with its target, an arrival sends it back, a crash puts it at the other end, and
+    only a given point that another vehicle blocks falls back to a random one.
     Returns the (n, 2) positions.
     """
     n = points.shape[0]
@@ -99,10 +103,14 @@ def _free_spot(key, points, others, min_dist, cfg: SimConfig, anchor, anchor_dis
     if layout is None:
         low = cfg.arena_half_size - cfg.vehicle_radius
         candidates = jax.random.uniform(key, (N_CANDIDATES, 2), minval=-low, maxval=low)
-    else:
+    elif layout.given is None:
         region = (slot % layout.n_regions if anchor is None else layouts.partner(
             layouts.region_of(anchor[0], anchor[1], layout.regions, jnp), layout.n_regions))
         candidates = _spawn_candidates(key, layout, map_id, region)
+    else:
+        point = _given_point(layout.given, slot, anchor)
+        region = layouts.region_of(point[0], point[1], layout.regions, jnp)
+        candidates = _spawn_candidates(key, layout, map_id, region).at[0].set(point)
     cx, cy = candidates[:, 0], candidates[:, 1]
     distance = lambda x, y: jnp.sqrt((cx - x) ** 2 + (cy - y) ** 2)
     gap = distance(points[:, :1], points[:, 1:])  # (n, N_CANDIDATES)
@@ -111,6 +119,16 @@ def _free_spot(key, points, others, min_dist, cfg: SimConfig, anchor, anchor_dis
         room = jnp.minimum(room, distance(anchor[0], anchor[1]) - anchor_dist)
     fits = room > 0
     return candidates[jnp.where(jnp.any(fits), jnp.argmax(fits), jnp.argmax(room))]
+
+
+def _given_point(given, slot, anchor):
+    """Vehicle `slot`'s given point: its start, or with an anchor whichever of its start and
+    target lies farther from it, so that a vehicle shuttles between the two."""
+    start, target = jnp.asarray(given, jnp.float32)[slot]
+    if anchor is None:
+        return start
+    farther = jnp.sum((start - anchor) ** 2) >= jnp.sum((target - anchor) ** 2)
+    return jnp.where(farther, start, target)
 
 
 def _spawn_candidates(key, layout: layouts.Layout, map_id, region):
