@@ -5,7 +5,9 @@ ExperimentConfig whose `name` is the module's) and `run(cfg, run_dir) -> dict`. 
 adding its name to EXPERIMENTS. A module may run several (`CONFIGS`: name -> Config, each
 `name` in EXPERIMENTS mapping to the module): `compare` is `data_cost` at a small size.
 
-Top-level fields shared by the training experiments: `method`, `seed` (the first seed),
+Top-level fields shared by the training experiments: `imports` (modules imported before the
+run, such as one that registers a method of your own: `imports=[mylab.methods] method=mine`),
+`method`, `seed` (the first seed),
 `seeds` (how many are trained together in one process), `resume`, `overwrite`, `logger`
 (`none|tensorboard|wandb`: where each epoch goes besides metrics.jsonl), the `train` node (the
 protocol: cycles, num_envs, eval_every, checkpoint_every, ...) and the `mfs` group (the
@@ -38,6 +40,7 @@ from mfsjax.mfs import MFSConfig
 from mfsjax.sac import SACConfig
 from mfsjax.sim import SimConfig
 from mfsjax.train import TrainConfig
+from mfsjax.validation import ConfigError
 
 EXPERIMENTS = {"demo": "demo", "train": "train", "dfs_table": "dfs_table",  # name -> module
                "fidelity_cost": "fidelity_cost", "data_cost": "data_cost",
@@ -106,6 +109,7 @@ class RunConfig:
     seed: int = 0
     seeds: int = 2  # seeds trained together by experiment=train (SAC's spread is wide)
     method: str = "sac"
+    imports: list[str] = field(default_factory=list)  # modules to import first (`import_all`)
     resume: bool = False  # continue the run in hydra.run.dir from its newest checkpoint
     overwrite: bool = False  # start over in a hydra.run.dir that holds a run (removing it)
     logger: str = "none"  # also log each epoch to none|tensorboard|wandb (`mfsjax.loggers`)
@@ -134,6 +138,20 @@ def register() -> ConfigStore:
 def experiment_module(name: str):
     """The module that runs experiment `name` (its `run`)."""
     return importlib.import_module(f"experiments.{EXPERIMENTS[name]}")
+
+
+def import_all(names) -> None:
+    """Import each module of `imports` (one that calls `mfsjax.methods.register` makes its
+    method trainable by name); a module Python cannot find is a ConfigError."""
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as error:
+            if not (error.name and (name == error.name or name.startswith(error.name + "."))):
+                raise  # the module exists and itself imports something missing
+            raise ConfigError("", "imports", list(names),
+                              f"modules Python can import from here ({name!r} is not one)"
+                              ) from None
 
 
 def to_dataclass(cls, node: DictConfig):

@@ -29,7 +29,7 @@ from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
-from experiments.conf import experiment_module, register
+from experiments.conf import experiment_module, import_all, register
 from mfsjax.loggers import LoggerUnavailable, check_kind
 from mfsjax.rundir import RunDirError, hold, write_atomic
 from mfsjax.stopping import Stopped
@@ -73,6 +73,7 @@ def main(cfg: DictConfig) -> None:
     with contextlib.redirect_stdout(_LogLines(sys.stdout)):
         try:
             check_kind(cfg.logger)
+            import_all(cfg.imports)
             with hold(run_dir, cfg.resume, cfg.overwrite):  # Ctrl-C before training: one line
                 write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
                 results = module.run(cfg, run_dir)

@@ -65,6 +65,7 @@ def _naive_reaches(cfg):
     return reaches / (32 * cfg.n_vehicles)
 
 
+@pytest.mark.slow
 def test_the_naive_policy_reaches_more_when_it_follows_the_waypoints():
     straight = _naive_reaches(DOOR.replace(waypoint_lookahead=0.0, progress="euclid"))
     assert _naive_reaches(DOOR) > 1.5 * straight

@@ -195,6 +195,7 @@ GATED = MFSConfig(search_decay=3.0, search_window="start", failed_search="retry"
                   workers=0, run_ahead=2)
 
 
+@pytest.mark.slow
 def test_a_gated_authors_run_resumes_exactly(tmp_path):
     """test_mfs's run (its SAC side from test_mfs's trainer) under the authors' options."""
     like = mfs_trainer()  # the SAC side is the same: reuse its compiled functions
