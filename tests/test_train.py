@@ -27,6 +27,8 @@ from mfsjax.train import (
     seed_keys,
     train,
 )
+from mfsjax.train.checkpoints import restore_or_init
+from mfsjax.validation import ConfigError
 from tests import golden
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -352,3 +354,26 @@ def test_train_hands_eachepoch_record_to_its_logger(trainer, tmp_path):
     lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [step for _, step in calls] == [2, 4, 6]
     assert [record for record, _ in calls] == lines
+
+
+def test_init_agent_starts_a_run_with_other_vehicles_from_a_runs_agent(reference, tmp_path):
+    results, carry, run_dir = reference
+    more = SIM.replace(n_vehicles=3)  # the observations per vehicle do not depend on n
+    spec = RunSpec(TRAIN.replace(init_agent=str(run_dir)), more, SAC_CFG)
+    meta = {}
+    loaded, *_ = restore_or_init(make_trainer(spec), spec, None, meta, resume=False)
+    same_tree(loaded.agent, carry.agent)
+    assert np.asarray(loaded.env_state.sim.pose).shape[2] == 3  # its own environments
+    assert meta["init_agent"] == {"run_dir": str(run_dir), "epoch": TRAIN.epochs,
+                                  "hf_samples_per_seed": results["final_hf_samples_per_seed"]}
+    one = RunSpec(TRAIN.replace(init_agent=str(run_dir), seeds=1), more, SAC_CFG)
+    with pytest.raises(ConfigError, match=r"TrainConfig.init_agent='.*' is invalid: allowed a "
+                                          r"run directory whose newest checkpoint holds an "
+                                          r"agent like this run's \(.*\[2, 2\] there, "
+                                          r"float32\[1, 2\] here; the same networks and "
+                                          r"observations, for 1 "
+                                          r"seeds or 1\)"):
+        restore_or_init(make_trainer(one), one, None, {}, resume=False)
+    with pytest.raises(ConfigError, match=r"TrainConfig.init_agent='nope' is invalid: allowed "
+                                          r"'' or a run directory with a checkpoints/ folder"):
+        TrainConfig(init_agent="nope")

@@ -17,9 +17,11 @@ import numpy as np
 
 from mfsjax.rollout import TrainCarry
 from mfsjax.rundir import RunDirError, differences, write_atomic
+from mfsjax.sac import AgentState
 from mfsjax.tally import Tally
 from mfsjax.train.spec import RunSpec
 from mfsjax.train.trainer import Trainer, seed_keys
+from mfsjax.validation import ConfigError
 
 
 class CheckpointError(RunDirError):
@@ -28,14 +30,20 @@ class CheckpointError(RunDirError):
 
 def restore_or_init(trainer: Trainer, spec: RunSpec, store, meta: dict,
                     resume: bool) -> tuple[TrainCarry, list[dict], int, Tally]:
-    """A fresh carry, or with resume the newest checkpoint that restores, refused when it was
-    made with other settings (`RunSpec.resume_view`) -> carry, history (the epochs' records),
-    epochs done, tally."""
+    """A fresh carry (its agent `TrainConfig.init_agent`'s where that is set), or with resume
+    the newest checkpoint that restores, refused when it was made with other settings
+    (`RunSpec.resume_view`) -> carry, history (the epochs' records), epochs done, tally. meta
+    gains "init_agent", what the agent was loaded from (`load_agent`), where it was."""
     seeds = spec.train.seeds
     carry = trainer.init(seed_keys(spec.train))
     if not (resume and store.latest() is not None):
+        if spec.train.init_agent:
+            agent, meta["init_agent"] = load_agent(spec.train.init_agent, carry.agent)
+            carry = trainer.shard(carry.replace(agent=agent))
         return carry, [], 0, Tally.zeros(seeds)
     carry, saved = store.restore(carry)
+    if "init_agent" in saved:
+        meta["init_agent"] = saved["init_agent"]
     changed = differences(spec.resume_view(saved["config"]), spec.resume_view(meta["config"]))
     if changed:
         raise RunDirError(f"resume=true: the run in {store.run_dir} has other settings: "
@@ -44,6 +52,66 @@ def restore_or_init(trainer: Trainer, spec: RunSpec, store, meta: dict,
     history = saved["history"]
     tally = Tally.from_record(history[-1]) if history else Tally.zeros(seeds)
     return carry, history, saved["epoch"], tally
+
+
+def load_agent(run_dir: str, like: AgentState) -> tuple[AgentState, dict]:
+    """The SAC agent (parameters, targets, temperature, optimisers, update count) of the
+    newest checkpoint in run_dir, laid out like `like` (S seeds): the run's S seeds, or one
+    given to every seed. Its environments, buffer and method state are not read, so it may
+    come from a run with other vehicles or another scene, as long as the networks match.
+    Returns the agent and a record of it: run_dir, its epoch and its HF samples per seed."""
+    import orbax.checkpoint as ocp
+    fail = lambda why: ConfigError("TrainConfig", "init_agent", run_dir,
+                                   f"a run directory whose newest checkpoint holds an agent "
+                                   f"like this run's ({why})")
+    try:
+        manager = ocp.CheckpointManager(Path(run_dir, "checkpoints").absolute(),
+                                        options=ocp.CheckpointManagerOptions(create=False))
+        step = manager.latest_step()
+        if step is None:
+            raise fail("it holds no checkpoint")
+        with _held_stderr():
+            out = manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+        manager.close()
+    except ConfigError:
+        raise
+    except Exception as error:  # noqa: BLE001 - any unreadable file means the same
+        raise fail(_reason(error)) from None
+    seeds = np.shape(like.log_alpha)[0]
+    leaves = []
+    for path, mine in jax.tree_util.tree_leaves_with_path(like):
+        name = jax.tree_util.keystr(path)
+        theirs = _saved_leaf(out.state["agent"], path)
+        if theirs is None:
+            raise fail(f"no {name} there")
+        theirs = np.asarray(theirs)
+        if theirs.shape[:1] == (1,) and seeds > 1:
+            theirs = np.repeat(theirs, seeds, axis=0)
+        if theirs.shape != np.shape(mine) or theirs.dtype != np.dtype(mine.dtype):
+            raise fail(f"{name} is {theirs.dtype}{list(theirs.shape)} there, "
+                       f"{np.dtype(mine.dtype)}{list(np.shape(mine))} here; the same networks "
+                       f"and observations, for {seeds} seeds or 1")
+        leaves.append(theirs)
+    agent = jax.tree.unflatten(jax.tree.structure(like), leaves)
+    history = out.meta.get("history") or [{}]
+    return agent, {"run_dir": str(run_dir), "epoch": out.meta.get("epoch"),
+                   "hf_samples_per_seed": history[-1].get("hf_samples_per_seed")}
+
+
+def _saved_leaf(saved, path):
+    """The leaf at `path` (a key path of the carry's tree) in a checkpoint restored without a
+    target, where dataclasses and named tuples read back as dicts and tuples as lists; None
+    where it has none."""
+    for key in path:
+        name = next(getattr(key, attr) for attr in ("key", "name", "idx") if hasattr(key, attr))
+        if isinstance(saved, list | tuple) and isinstance(name, int) and name < len(saved):
+            saved = saved[name]
+        elif isinstance(saved, dict) and str(name) in saved:
+            saved = saved[str(name)]
+        else:
+            return None
+    return saved
 
 
 class CheckpointStore:

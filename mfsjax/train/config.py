@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 from mfsjax import fidelity, methods, sim
 from mfsjax.validation import checker, is_int, is_real
@@ -33,6 +34,9 @@ class TrainConfig:
     # the sim config's own level throughout. Evaluation is always on the sim config.
     fidelity: tuple = ()
     empty_buffer_at_switch: bool = False  # a level switch starts from an empty replay buffer
+    # a run directory whose newest checkpoint's SAC agent this run starts from instead of a
+    # fresh one (`checkpoints.load_agent`): a curriculum, e.g. two vehicles, then six
+    init_agent: str = ""
 
     def __post_init__(self) -> None:
         _check(self.method in methods.names(), "method", self.method,
@@ -54,6 +58,10 @@ class TrainConfig:
                    "a finite number >= 0 (0: measured at start-up)")
         _check(isinstance(self.empty_buffer_at_switch, bool), "empty_buffer_at_switch",
                self.empty_buffer_at_switch, "True or False")
+        _check(isinstance(self.init_agent, str) and (
+            not self.init_agent or Path(self.init_agent, "checkpoints").is_dir()),
+            "init_agent", self.init_agent, "'' or a run directory with a checkpoints/ folder "
+            "(a previous run's, e.g. outputs/<date>/<time>/sac)")
         object.__setattr__(self, "fidelity", fidelity.parse_schedule(self.fidelity, self.cycles))
 
     @property

@@ -177,7 +177,10 @@ def _train(spec: RunSpec, run_dir: Path | None, resume: bool, stop_after: int | 
             store.close()
     if eval_metrics is None:  # resumed at the end: evaluate the restored policy again
         eval_metrics = trainer.evaluate(carry.agent.actor_params, False)
-    return summary(spec, trainer, history, eval_metrics, naive, costs, carry, run_dir), carry
+    results = summary(spec, trainer, history, eval_metrics, naive, costs, carry, run_dir)
+    if "init_agent" in meta:
+        results["init_agent"] = meta["init_agent"]
+    return results, carry
 
 
 def _trainers(trainer, spec: RunSpec) -> tuple[Trainer, ...]:
