@@ -374,6 +374,7 @@ def test_init_agent_starts_a_run_with_other_vehicles_from_a_runs_agent(reference
                                           r"observations, for 1 "
                                           r"seeds or 1\)"):
         restore_or_init(make_trainer(one), one, None, {}, resume=False)
-    with pytest.raises(ConfigError, match=r"TrainConfig.init_agent='nope' is invalid: allowed "
-                                          r"'' or a run directory with a checkpoints/ folder"):
-        TrainConfig(init_agent="nope")
+    nope = RunSpec(TRAIN.replace(init_agent=str(tmp_path)), more, SAC_CFG)
+    with pytest.raises(ConfigError, match=r"TrainConfig.init_agent='.*' is invalid: allowed a "
+                                          r"run directory .* \(it has no checkpoints/ folder\)"):
+        restore_or_init(make_trainer(nope), nope, None, {}, resume=False)

@@ -64,6 +64,8 @@ def load_agent(run_dir: str, like: AgentState) -> tuple[AgentState, dict]:
     fail = lambda why: ConfigError("TrainConfig", "init_agent", run_dir,
                                    f"a run directory whose newest checkpoint holds an agent "
                                    f"like this run's ({why})")
+    if not Path(run_dir, "checkpoints").is_dir():
+        raise fail("it has no checkpoints/ folder")
     try:
         manager = ocp.CheckpointManager(Path(run_dir, "checkpoints").absolute(),
                                         options=ocp.CheckpointManagerOptions(create=False))

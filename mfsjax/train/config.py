@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 
 from mfsjax import fidelity, methods, sim
 from mfsjax.validation import checker, is_int, is_real
@@ -58,10 +57,8 @@ class TrainConfig:
                    "a finite number >= 0 (0: measured at start-up)")
         _check(isinstance(self.empty_buffer_at_switch, bool), "empty_buffer_at_switch",
                self.empty_buffer_at_switch, "True or False")
-        _check(isinstance(self.init_agent, str) and (
-            not self.init_agent or Path(self.init_agent, "checkpoints").is_dir()),
-            "init_agent", self.init_agent, "'' or a run directory with a checkpoints/ folder "
-            "(a previous run's, e.g. outputs/<date>/<time>/sac)")
+        _check(isinstance(self.init_agent, str), "init_agent", self.init_agent,
+               "a str: '' or a previous run's directory (`checkpoints.load_agent`)")
         object.__setattr__(self, "fidelity", fidelity.parse_schedule(self.fidelity, self.cycles))
 
     @property
