@@ -15,6 +15,7 @@ TINY = ["--jaxnav", "--envs", "2", "--lasers", "8", "--steps", "3", "--repeats",
         "--quiet", "--cpu-devices", str(jax.local_device_count())]
 
 
+@pytest.mark.slow
 def test_jaxnav_case_writes_positive_rates_their_ratio_and_the_machine(tmp_path):
     out = tmp_path / "jaxnav.json"
     sim_bench.main([*TINY, "--jaxnav-maps", "empty", "--out", str(out)])
@@ -41,6 +42,7 @@ def test_jaxnav_case_without_jaxmarl_times_ours_alone(monkeypatch, capsys):
     assert "| default |" in sim_bench.report(results)
 
 
+@pytest.mark.slow
 def test_jaxnav_maps_and_go_to_goal_rollout():
     """The empty map has only its border walls and the default one more; on the empty map the
     go-to-goal action brings the agents nearer their goals (observation [-3]: distance)."""
