@@ -132,6 +132,7 @@ def test_one_trainer_per_level_sharing_what_has_no_level(trainers):
     assert len({id(t.evaluate) for t in trainers}) == len({id(t.update_k) for t in trainers}) == 1
 
 
+@pytest.mark.slow
 def test_samples_by_level_cycle_by_cycle(reference):
     results, _, run_dir = reference
     per_cycle = TRAIN.steps_per_cycle * TRAIN.num_envs  # 40 transitions a cycle per seed
@@ -147,6 +148,7 @@ def test_samples_by_level_cycle_by_cycle(reference):
     assert lines[1]["samples_by_level"] == {"0x1": 80, "4x2": 40, "8x2": 40}
 
 
+@pytest.mark.slow
 def test_evaluation_is_on_the_hf_simulator(reference, trainers):
     results, carry, _ = reference
     actor = jax.tree.map(lambda x: x[0], carry.agent.actor_params)
@@ -159,6 +161,7 @@ def test_evaluation_is_on_the_hf_simulator(reference, trainers):
     assert scores[0] != pytest.approx(scores[8], rel=1e-3)
 
 
+@pytest.mark.slow
 def test_switch_observes_at_the_new_level_and_empties_the_buffer_on_request(reference, trainers):
     _, carry, _ = reference
     size = np.asarray(carry.buffer.size)
@@ -189,6 +192,7 @@ def test_resume_in_mid_schedule_is_exact(reference, trainers, tmp_path):
         jax.tree.map(np.testing.assert_array_equal, resumed_carry.agent, carry.agent)
 
 
+@pytest.mark.slow
 def test_empty_buffer_at_switch_keeps_only_the_last_level(trainers, tmp_path):
     cfg = TRAIN.replace(empty_buffer_at_switch=True, cycles=4, fidelity=SCHEDULE)
     _, carry = train(RunSpec(cfg, SIM, SAC_CFG), progress=False, trainer=trainers)
