@@ -66,20 +66,21 @@ def load_agent(run_dir: str, like: AgentState) -> tuple[AgentState, dict]:
                                    f"like this run's ({why})")
     if not Path(run_dir, "checkpoints").is_dir():
         raise fail("it has no checkpoints/ folder")
+    manager = ocp.CheckpointManager(Path(run_dir, "checkpoints").absolute(),
+                                    options=ocp.CheckpointManagerOptions(create=False))
     try:
-        manager = ocp.CheckpointManager(Path(run_dir, "checkpoints").absolute(),
-                                        options=ocp.CheckpointManagerOptions(create=False))
         step = manager.latest_step()
         if step is None:
             raise fail("it holds no checkpoint")
         with _held_stderr():
             out = manager.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
-        manager.close()
     except ConfigError:
         raise
     except Exception as error:  # noqa: BLE001 - any unreadable file means the same
         raise fail(_reason(error)) from None
+    finally:
+        manager.close()
     seeds = np.shape(like.log_alpha)[0]
     leaves = []
     for path, mine in jax.tree_util.tree_leaves_with_path(like):
