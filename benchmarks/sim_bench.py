@@ -28,7 +28,8 @@ same agents and beams, a lidar range of laser_range (3 m), on --jaxnav-maps, `em
 11 x 11 m grid with only the border walls) and `default` (its constructor's map,
 Grid-Rand-Poly: up to 30% of the interior cells filled at random), both simulators on the same
 maps from the same starts and goals: ours reads the occupancy arrays of JaxNav's resets as
-segments (`mfsjax.interop.jaxnav`). Its rollout is the same jitted, vmapped lax.scan of as
+segments and packed cells (`mfsjax.interop.jaxnav`), and its exact lidar and crash tests read
+the grid lines (`mfsjax.sim.gridcells`). Its rollout is the same jitted, vmapped lax.scan of as
 many steps, the environments split over the devices as ours, with a go-to-goal action (full
 speed, turn rate the heading error clipped to max_w) read from the carried observation, and its
 step returns every agent's observation. It runs `step_env`, not `step`: `step` computes a whole
@@ -489,9 +490,9 @@ def run_jaxnav(args, meta: dict) -> dict:
                 method="jitted, vmapped lax.scan rollouts of step + observe of every agent, "
                        "warm calls, median of repeats, ours and JaxNav's sampled in turn, "
                        "both split over the jax devices, on the same maps (JaxNav's resets' "
-                       "occupancy arrays, ours as grid_segments) from the same starts and "
+                       "occupancy arrays, ours as grid_obstacles) from the same starts and "
                        f"goals; ours: naive policy, {args.substeps} sub-steps, exact "
-                       "ray-segment lidar; JaxNav: go-to-goal action, step_env (no "
+                       "lidar on the packed grid's lines; JaxNav: go-to-goal action, step_env (no "
                        "auto-reset), its defaults but agents, beams and lidar range")
     return {"meta": meta, "jaxnav": [r._asdict() for r in rows]}
 

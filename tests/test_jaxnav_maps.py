@@ -12,7 +12,7 @@ import pytest
 
 from mfsjax.interop.jaxnav import grids_to_obstacles
 from mfsjax.sim.gridmap import grid_segments
-from mfsjax.sim.obstacles import clearance, make_obstacles, obstacle_ranges
+from mfsjax.sim.obstacles import clearance, grid_obstacles, obstacle_ranges
 
 jaxnav_env = pytest.importorskip("jaxmarl.environments.jaxnav.jaxnav_env")
 
@@ -30,11 +30,12 @@ def test_our_lidar_reads_jaxnavs_maps_as_jaxnav_does():
     gaps, total = [], 0
     for index in range(6):
         grid = np.asarray(states.map_data[index])
-        walls = make_obstacles(grid_segments(grid), xp=np)
+        walls = grid_obstacles(grid, xp=np)  # packed cells: the lidar reads the grid lines
+        segments = walls.replace(cells=None)  # the same walls tested segment by segment
         # poses in free cells, clear of the walls by more than a sample
         points = rng.uniform(1, grid.shape[0] - 1, size=(400, 2))
         free = grid[points[:, 1].astype(int), points[:, 0].astype(int)] == 0
-        free &= clearance(points[:, 0], points[:, 1], walls, np) > 0.1
+        free &= clearance(points[:, 0], points[:, 1], segments, np) > 0.1
         points = points[free][:40]
         theta = rng.uniform(-np.pi, np.pi, len(points))
         one = jax.tree.map(lambda x: jnp.repeat(x[index][None], len(points), axis=0), states)
@@ -42,8 +43,10 @@ def test_our_lidar_reads_jaxnavs_maps_as_jaxnav_does():
                           theta=jnp.asarray(theta[:, None], jnp.float32))
         theirs = np.asarray(sense(one)).reshape(len(points), -1)
         angles = theta[:, None] + np.asarray(env.lidar_angles)[None]
-        ours = np.minimum(obstacle_ranges(points[:, 0], points[:, 1], np.cos(angles),
-                                          np.sin(angles), walls, np), RANGE)
+        rays = points[:, 0], points[:, 1], np.cos(angles), np.sin(angles)
+        ours = np.minimum(obstacle_ranges(*rays, walls, RANGE, np), RANGE)
+        exact = np.minimum(obstacle_ranges(*rays, segments, RANGE, np), RANGE)
+        assert np.abs(ours - exact).max() < 1e-9
         gaps.append((theirs - ours).ravel())
         total += ours.size
     gap = np.concatenate(gaps)

@@ -12,26 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfsjax.sim import SimConfig, SimState
-from mfsjax.sim.gridmap import grid_segments
-from mfsjax.sim.obstacles import Obstacles
+from mfsjax.sim.obstacles import Obstacles, grid_obstacles
 
 
 def grids_to_obstacles(grids, cell_size: float = 1.0) -> Obstacles:
     """(E, H, W) occupancy grids -> Obstacles with segments (E, M, 4) padded to the longest
-    map's count (masked), no discs; map_id -1 (a user's own sets)."""
-    grids = np.asarray(grids)
-    per_map = [grid_segments(g, cell_size) for g in grids.reshape((-1,) + grids.shape[-2:])]
-    m = max(1, max(len(s) for s in per_map))
-    segments = np.zeros((len(per_map), m, 4), np.float32)
-    mask = np.zeros((len(per_map), m), bool)
-    for i, s in enumerate(per_map):
-        segments[i, :len(s)], mask[i, :len(s)] = s, True
-    batch = grids.shape[:-2]
-    return Obstacles(segments=jnp.asarray(segments.reshape(batch + (m, 4))),
-                     segment_mask=jnp.asarray(mask.reshape(batch + (m,))),
-                     discs=jnp.zeros(batch + (0, 3), jnp.float32),
-                     disc_mask=jnp.zeros(batch + (0,), bool),
-                     map_id=jnp.full(batch, -1, jnp.int32))
+    map's count (masked) and the packed cells, no discs; map_id -1 (a user's own sets)."""
+    return grid_obstacles(grids, cell_size)
 
 
 def states_from_jaxnav(state, cfg: SimConfig) -> SimState:

@@ -16,7 +16,7 @@ from mfsjax.sim.numpy_sim import (
     np_step,
     to_numpy,
 )
-from mfsjax.sim.obstacles import Obstacles, with_obstacles
+from mfsjax.sim.obstacles import Obstacles, grid_obstacles, with_grid, with_obstacles
 from mfsjax.sim.policy import naive_policy, target_in_vehicle_frame
 from mfsjax.sim.scenes import (
     crossing_scene,
@@ -30,8 +30,9 @@ from mfsjax.sim.state import SimState, StepInfo
 
 __all__ = [
     "Obstacles", "SimConfig", "SimState", "StepInfo", "collisions", "crossing_scene",
-    "grid_segments", "head_on_scene", "lidar", "load_grid", "make_state", "naive_policy",
+    "grid_obstacles", "grid_segments", "head_on_scene", "lidar", "load_grid", "make_state",
+    "naive_policy",
     "np_lidar", "np_make_state", "np_naive_policy", "np_observe", "np_step", "observe",
     "place_points", "place_points_many", "ray_angles", "reset", "step",
-    "target_in_vehicle_frame", "to_numpy", "with_obstacles", "wrap_angle",
+    "target_in_vehicle_frame", "to_numpy", "with_grid", "with_obstacles", "wrap_angle",
 ]

@@ -51,7 +51,8 @@ def lidar(state: SimState, cfg: SimConfig, xp=jnp):
         nearest_gap = xp.where(nearer, gap, nearest_gap)
     ranges = xp.where(nearest < np.inf, nearest - xp.sqrt(nearest_gap), cfg.laser_range)
     if state.obstacles is not None:
-        ranges = xp.minimum(ranges, obstacle_ranges(x, y, ray_x, ray_y, state.obstacles, xp))
+        ranges = xp.minimum(ranges, obstacle_ranges(x, y, ray_x, ray_y, state.obstacles,
+                                                        cfg.laser_range, xp))
     if cfg.walls:
         ranges = xp.minimum(ranges, _wall_distance(x, y, ray_x, ray_y, cfg, xp))
     return xp.clip(ranges, 0.0, cfg.laser_range)

@@ -50,6 +50,7 @@ class Layout:
     jitter: float  # a spawn is a point moved by up to this much along each axis
     regions: str  # "one", "halves" (x < 0, x >= 0) or "arms" (east, north, west, south)
     given: np.ndarray | None = None  # (n, 2, 2): each vehicle's given start and target
+    grids: np.ndarray | None = None  # (P, H, W) 0/1 of a grid scene, centred at the origin
 
     @property
     def n_regions(self) -> int:
@@ -117,6 +118,7 @@ def build_layout(key: tuple) -> Layout:
                 raise SceneError("map_path", map_path, error.allowed) from None
             (segments, discs), solid = _grid_map(grid), _in_grid_walls(grid)
             setting["bounds"] = (grid.shape[1] / 2, grid.shape[0] / 2)
+            grids = [grid]
             field, value = "map_path", map_path
         elif scene == "bottleneck":
             (segments, discs), solid = _bottleneck(half, door), None
@@ -124,6 +126,8 @@ def build_layout(key: tuple) -> Layout:
         else:
             (segments, discs), solid = _intersection(half, door), _in_corners(door / 2)
             field, value = "door_width", door
+        if scene != "map":
+            grids = None
         area = _free_area(segments, discs, solid, setting)
         spawn = None if area is None else _spawn_points(area, regions, setting, rng)
         if spawn is None:
@@ -133,7 +137,7 @@ def build_layout(key: tuple) -> Layout:
         maps = [(segments, discs, spawn)]
         given = _given(starts_path, area, setting) if starts_path else None
     else:
-        maps = []
+        maps, grids = [], [] if scene == "grid" else None
         for _ in range(MAX_TRIES * n_maps):
             if scene == "obstacles":
                 segments, discs, boxes = _random_obstacles(rng, half, density)
@@ -145,6 +149,8 @@ def build_layout(key: tuple) -> Layout:
             spawn = None if area is None else _spawn_points(area, regions, setting, rng)
             if spawn is not None:
                 maps.append((segments, discs, spawn))
+                if grids is not None:
+                    grids.append(grid)
             if len(maps) == n_maps:
                 break
         else:
@@ -153,10 +159,11 @@ def build_layout(key: tuple) -> Layout:
             raise SceneError(field, value, f"a sparser map: {MAX_TRIES * n_maps} random maps "
                              f"gave {len(maps)} of {n_maps} with room for {n} vehicles")
         given = None
-    return _pad(maps, regions, _plan_step(max(setting["bounds"])) / 2, given)
+    return _pad(maps, regions, _plan_step(max(setting["bounds"])) / 2, given,
+                None if grids is None else np.stack(grids))
 
 
-def _pad(maps, regions: str, jitter: float, given) -> Layout:
+def _pad(maps, regions: str, jitter: float, given, grids) -> Layout:
     width = lambda rows: max(1, max(len(r) for r in rows))
     m, k = width([s for s, _, _ in maps]), width([d for _, d, _ in maps])
     n_regions = len(maps[0][2])
@@ -172,7 +179,7 @@ def _pad(maps, regions: str, jitter: float, given) -> Layout:
         out["discs"][i, :len(discs)], out["disc_mask"][i, :len(discs)] = discs, True
         for g, points in enumerate(spawn):
             out["spawn"][i, g, :len(points)], out["spawn_count"][i, g] = points, len(points)
-    return Layout(jitter=jitter, regions=regions, given=given, **out)
+    return Layout(jitter=jitter, regions=regions, given=given, grids=grids, **out)
 
 
 def _plan_step(half: float) -> float:

@@ -13,6 +13,8 @@ import numpy as np
 from flax import struct
 
 from mfsjax.sim.arrays import materialise
+from mfsjax.sim.gridcells import GridCells, fits, grid_cells, grid_ranges, grid_touches
+from mfsjax.sim.gridmap import grid_segments
 from mfsjax.sim.state import Array, SimState
 
 
@@ -25,6 +27,8 @@ class Obstacles:
     discs: Array  # (..., K, 3) x, y, r
     disc_mask: Array  # (..., K) bool
     map_id: Array  # (...,) int32: which of the scene's maps this is (-1: a user's own set)
+    cells: GridCells | None = None  # a grid map's walls packed, when the segments are exactly
+    # its `grid_segments`: lidar and crash tests then read the cells instead of the segments
 
 
 def make_obstacles(segments=None, discs=None, xp=jnp, map_id: int = -1) -> Obstacles:
@@ -70,6 +74,38 @@ def with_obstacles(state: SimState, segments=None, discs=None) -> SimState:
     return state.replace(obstacles=obstacles)
 
 
+def grid_obstacles(grids, cell_size: float = 1.0, origin=(0.0, 0.0), xp=jnp) -> Obstacles:
+    """Obstacles of one (H, W) occupancy grid or of stacked (..., H, W) grids (1 = wall; see
+    `grid_segments` for the convention): their merged segments, padded to the longest map's
+    count and masked, no discs, map_id -1. Grids of at most 32 cells a side also carry their
+    packed cells, so lidar and crashes test a few grid lines instead of every segment."""
+    grids = np.asarray(grids)
+    flat = grids.reshape((-1,) + grids.shape[-2:])
+    per_map = [grid_segments(g, cell_size, origin) for g in flat]
+    m = max(1, max(len(s) for s in per_map))
+    segments, mask = np.zeros((len(per_map), m, 4)), np.zeros((len(per_map), m), bool)
+    for i, s in enumerate(per_map):
+        segments[i, :len(s)], mask[i, :len(s)] = s, True
+    batch = grids.shape[:-2]
+    dtype = np.float64 if xp is np else np.float32
+    return Obstacles(segments=xp.asarray(segments.reshape(batch + (m, 4)), dtype),
+                     segment_mask=xp.asarray(mask.reshape(batch + (m,))),
+                     discs=xp.zeros(batch + (0, 3), dtype), disc_mask=xp.zeros(batch + (0,), bool),
+                     map_id=xp.full(batch, -1, np.int32),
+                     cells=grid_cells(grids, cell_size, origin, xp) if fits(flat[0]) else None)
+
+
+def with_grid(state: SimState, grid, cell_size: float = 1.0, origin=(0.0, 0.0)) -> SimState:
+    """`state` with an occupancy grid's walls as its obstacles (`grid_obstacles`): a (H, W)
+    grid for every scene of a batched state, or (..., H, W) grids, one per scene."""
+    xp = np if isinstance(state.pose, np.ndarray) else jnp
+    grid = np.asarray(grid)
+    batch = state.active.shape[:-1]
+    if grid.ndim == 2 and batch:
+        grid = np.broadcast_to(grid, batch + grid.shape)
+    return state.replace(obstacles=grid_obstacles(grid, cell_size, origin, xp))
+
+
 def segment_ranges(x, y, ray_x, ray_y, obstacles: Obstacles, xp=jnp):
     """(..., n, rays) distance along each ray to the nearest segment (inf where none is hit).
 
@@ -108,10 +144,13 @@ def disc_ranges(x, y, ray_x, ray_y, obstacles: Obstacles, xp=jnp):
     return xp.min(xp.where(hit, along - xp.sqrt(xp.where(hit, gap, 0.0)), np.inf), axis=-1)
 
 
-def obstacle_ranges(x, y, ray_x, ray_y, obstacles: Obstacles, xp=jnp):
-    """(..., n, rays) distance to the nearest obstacle of either kind (inf where none)."""
+def obstacle_ranges(x, y, ray_x, ray_y, obstacles: Obstacles, laser_range: float, xp=jnp):
+    """(..., n, rays) distance to the nearest obstacle of either kind (inf, or with a grid
+    beyond laser_range, where none)."""
     ranges = None
-    if obstacles.segments.shape[-2]:
+    if obstacles.cells is not None:
+        ranges = grid_ranges(x, y, ray_x, ray_y, obstacles.cells, laser_range, xp)
+    elif obstacles.segments.shape[-2]:
         ranges = segment_ranges(x, y, ray_x, ray_y, obstacles, xp)
     if obstacles.discs.shape[-2]:
         discs = disc_ranges(x, y, ray_x, ray_y, obstacles, xp)
@@ -147,7 +186,9 @@ def touches(x, y, radius: float, obstacles: Obstacles, xp=jnp):
     """(..., n) bool: the disc of `radius` at each point overlaps an obstacle (no square
     roots: it runs every sub-step)."""
     hit = xp.zeros(x.shape, dtype=bool)
-    if obstacles.segments.shape[-2]:
+    if obstacles.cells is not None:
+        hit = grid_touches(x, y, radius, obstacles.cells, xp)
+    elif obstacles.segments.shape[-2]:
         hit = _segment_distance_sq(x, y, obstacles, xp) < radius ** 2
     if obstacles.discs.shape[-2]:
         disc = obstacles.discs[..., None, :, :]
