@@ -74,6 +74,17 @@ def _word(words, index, xp):
     return xp.where(inside, picked, xp.zeros((), words.dtype))
 
 
+def _near_words(words, base, count: int, xp):
+    """(..., n, 2 count) the words at base - count .. base - 1, then base + 1 .. base + count
+    of words (..., L), for base (..., n); 0 (free) outside the grid. One look-up per vehicle
+    into a copy of the words with zeros around them."""
+    pad = count + 1
+    padded = xp.pad(words, [(0, 0)] * (words.ndim - 1) + [(pad, pad)])[..., None, :]
+    offsets = np.concatenate([np.arange(-count, 0), np.arange(1, count + 1)]) + pad
+    index = xp.clip(base[..., None] + offsets, 0, padded.shape[-1] - 1).astype(np.int32)
+    return xp.take_along_axis(padded, index, axis=-1)
+
+
 def _bit(word, index, size: int, xp):
     """Whether bit `index` of `word` is set; False for an index outside [0, size)."""
     inside = (index >= 0) & (index < size)
@@ -91,11 +102,11 @@ def _crossings(p, q, d_p, d_q, words, size_q: int, count: int, xp):
     base = xp.floor(p)
     forward = d_p >= 0
     inverse = 1 / xp.where(forward, xp.maximum(d_p, 1e-12), xp.minimum(d_p, -1e-12))
+    near = _near_words(words, base, count, xp)
     best = xp.full(d_p.shape, np.inf, dtype=d_p.dtype)
     for m in range(count):
         ahead, behind = base + 1 + m, base - m  # the m-th line each way
-        word = xp.where(forward, _word(words, ahead, xp)[..., None],
-                        _word(words, behind - 1, xp)[..., None])
+        word = xp.where(forward, near[..., count + m, None], near[..., count - 1 - m, None])
         line = xp.where(forward, ahead[..., None], behind[..., None])
         t = (line - p[..., None]) * inverse
         wall = _bit(word, xp.floor(q[..., None] + t * d_q), size_q, xp) & (t >= 0)
@@ -117,20 +128,22 @@ def grid_ranges(x, y, ray_x, ray_y, cells: GridCells, laser_range: float, xp=jnp
 
 
 def grid_touches(x, y, radius: float, cells: GridCells, xp=jnp):
-    """(..., n) bool: the disc of `radius` at each centre overlaps a wall cell."""
+    """(..., n) bool: the disc of `radius` at each centre overlaps a wall cell. Only the
+    columns from floor(u - r) to floor(u + r) and the rows alike can hold one: 2 x 2 cells
+    for a disc narrower than a cell."""
     c = cells.cell_size
     u, v = (x - cells.origin[0]) / c, (y - cells.origin[1]) / c
     r = radius / c
-    reach = math.ceil(r)
-    bu, bv = xp.floor(u), xp.floor(v)
+    span = math.floor(2 * r) + 2  # floor(u + r) - floor(u - r) < span
+    first_column, first_row = xp.floor(u - r), xp.floor(v - r)
     height = cells.rows.shape[-1]
     hit = xp.zeros(x.shape, dtype=bool)
-    for dj in range(-reach, reach + 1):
-        column = bu + dj
+    for dj in range(span):
+        column = first_column + dj
         word = _word(cells.columns, column, xp)
         gap_x = xp.maximum(xp.maximum(column - u, u - column - 1), 0.0)
-        for di in range(-reach, reach + 1):
-            row = bv + di
+        for di in range(span):
+            row = first_row + di
             gap_y = xp.maximum(xp.maximum(row - v, v - row - 1), 0.0)
             near = gap_x * gap_x + gap_y * gap_y < r * r
             hit = hit | (near & _bit(word, row, height, xp))
