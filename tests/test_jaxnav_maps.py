@@ -10,7 +10,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mfsjax.interop.jaxnav import grids_to_obstacles
 from mfsjax.sim.gridmap import grid_segments
 from mfsjax.sim.obstacles import clearance, grid_obstacles, obstacle_ranges
 
@@ -59,7 +58,7 @@ def test_jaxnavs_maps_batch_as_padded_obstacle_sets():
     grids = np.zeros((2, 5, 5), np.int8)
     grids[:, 0, :] = grids[:, -1, :] = grids[:, :, 0] = grids[:, :, -1] = 1
     grids[1, 2, 2] = 1
-    obstacles = grids_to_obstacles(grids)
+    obstacles = grid_obstacles(grids)
     counts = np.asarray(obstacles.segment_mask).sum(-1)
     assert counts.tolist() == [len(grid_segments(g)) for g in grids]
     assert obstacles.segments.shape[:2] == (2, counts.max())

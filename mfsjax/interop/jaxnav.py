@@ -12,13 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfsjax.sim import SimConfig, SimState
-from mfsjax.sim.obstacles import Obstacles, grid_obstacles
-
-
-def grids_to_obstacles(grids, cell_size: float = 1.0) -> Obstacles:
-    """(E, H, W) occupancy grids -> Obstacles with segments (E, M, 4) padded to the longest
-    map's count (masked) and the packed cells, no discs; map_id -1 (a user's own sets)."""
-    return grid_obstacles(grids, cell_size)
+from mfsjax.sim.obstacles import grid_obstacles
 
 
 def states_from_jaxnav(state, cfg: SimConfig) -> SimState:
@@ -31,4 +25,4 @@ def states_from_jaxnav(state, cfg: SimConfig) -> SimState:
     pose = np.concatenate([pos[..., :2], theta[..., None]], axis=-1).astype(np.float32)
     return SimState(pose=jnp.asarray(pose), target=jnp.asarray(state.goal, jnp.float32),
                     active=jnp.ones(pose.shape[:-1], bool),
-                    obstacles=grids_to_obstacles(state.map_data))
+                    obstacles=grid_obstacles(state.map_data))

@@ -20,6 +20,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import ndimage
 
+from mfsjax.sim.gridcells import GridCells, fits, grid_cells
 from mfsjax.sim.gridmap import GridError, grid_segments, load_grid
 from mfsjax.sim.obstacles import clearance, make_obstacles
 
@@ -50,7 +51,7 @@ class Layout:
     jitter: float  # a spawn is a point moved by up to this much along each axis
     regions: str  # "one", "halves" (x < 0, x >= 0) or "arms" (east, north, west, south)
     given: np.ndarray | None = None  # (n, 2, 2): each vehicle's given start and target
-    grids: np.ndarray | None = None  # (P, H, W) 0/1 of a grid scene, centred at the origin
+    cells: GridCells | None = None  # (P, ...) a grid scene's maps packed, NumPy
 
     @property
     def n_regions(self) -> int:
@@ -108,6 +109,7 @@ def build_layout(key: tuple) -> Layout:
     setting = dict(n=n, radius=radius, bounds=(half, half))
     regions = {"bottleneck": "halves", "intersection": "arms"}.get(scene, "one")
     rng = np.random.default_rng(seed)
+    grids = [] if scene in ("grid", "map") else None
     if scene == "grid":
         setting["bounds"] = (grid_size / 2, grid_size / 2)
     if scene in ("bottleneck", "intersection", "map"):
@@ -118,7 +120,7 @@ def build_layout(key: tuple) -> Layout:
                 raise SceneError("map_path", map_path, error.allowed) from None
             (segments, discs), solid = _grid_map(grid), _in_grid_walls(grid)
             setting["bounds"] = (grid.shape[1] / 2, grid.shape[0] / 2)
-            grids = [grid]
+            grids.append(grid)
             field, value = "map_path", map_path
         elif scene == "bottleneck":
             (segments, discs), solid = _bottleneck(half, door), None
@@ -126,8 +128,6 @@ def build_layout(key: tuple) -> Layout:
         else:
             (segments, discs), solid = _intersection(half, door), _in_corners(door / 2)
             field, value = "door_width", door
-        if scene != "map":
-            grids = None
         area = _free_area(segments, discs, solid, setting)
         spawn = None if area is None else _spawn_points(area, regions, setting, rng)
         if spawn is None:
@@ -137,7 +137,7 @@ def build_layout(key: tuple) -> Layout:
         maps = [(segments, discs, spawn)]
         given = _given(starts_path, area, setting) if starts_path else None
     else:
-        maps, grids = [], [] if scene == "grid" else None
+        maps = []
         for _ in range(MAX_TRIES * n_maps):
             if scene == "obstacles":
                 segments, discs, boxes = _random_obstacles(rng, half, density)
@@ -159,11 +159,19 @@ def build_layout(key: tuple) -> Layout:
             raise SceneError(field, value, f"a sparser map: {MAX_TRIES * n_maps} random maps "
                              f"gave {len(maps)} of {n_maps} with room for {n} vehicles")
         given = None
-    return _pad(maps, regions, _plan_step(max(setting["bounds"])) / 2, given,
-                None if grids is None else np.stack(grids))
+    return _pad(maps, regions, _plan_step(max(setting["bounds"])) / 2, given, _cells(grids))
 
 
-def _pad(maps, regions: str, jitter: float, given, grids) -> Layout:
+def _cells(grids) -> GridCells | None:
+    """The maps of a grid scene packed, centred at the origin (None where there are none or
+    they are too large to pack)."""
+    if not grids or not fits(grids[0]):
+        return None
+    height, width = grids[0].shape
+    return grid_cells(np.stack(grids), origin=(-width / 2, -height / 2), xp=np)
+
+
+def _pad(maps, regions: str, jitter: float, given, cells) -> Layout:
     width = lambda rows: max(1, max(len(r) for r in rows))
     m, k = width([s for s, _, _ in maps]), width([d for _, d, _ in maps])
     n_regions = len(maps[0][2])
@@ -179,7 +187,7 @@ def _pad(maps, regions: str, jitter: float, given, grids) -> Layout:
         out["discs"][i, :len(discs)], out["disc_mask"][i, :len(discs)] = discs, True
         for g, points in enumerate(spawn):
             out["spawn"][i, g, :len(points)], out["spawn_count"][i, g] = points, len(points)
-    return Layout(jitter=jitter, regions=regions, given=given, grids=grids, **out)
+    return Layout(jitter=jitter, regions=regions, given=given, cells=cells, **out)
 
 
 def _plan_step(half: float) -> float:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mfsjax.sim import gridcells, layouts
+from mfsjax.sim import layouts
 from mfsjax.sim.config import SimConfig
 from mfsjax.sim.obstacles import Obstacles
 from mfsjax.sim.state import SimState
@@ -146,11 +146,8 @@ def scene_obstacles(map_id, cfg: SimConfig) -> Obstacles:
     """Map `map_id` (an int32 array) of the scene's pool as the state's obstacle set."""
     layout = layouts.layout(cfg)
     pick = lambda array, dtype: jnp.asarray(array, dtype)[map_id]
-    cells = None
-    if layout.grids is not None and gridcells.fits(layout.grids[0]):
-        (height, width), (columns, rows) = layout.grids.shape[1:], gridcells.pack_grid(layout.grids)
-        cells = gridcells.GridCells(columns=pick(columns, jnp.uint32), rows=pick(rows, jnp.uint32),
-                                    origin=(-width / 2, -height / 2))
+    cells = None if layout.cells is None else jax.tree.map(lambda a: jnp.asarray(a)[map_id],
+                                                             layout.cells)
     return Obstacles(segments=pick(layout.segments, jnp.float32),
                      segment_mask=pick(layout.segment_mask, bool),
                      discs=pick(layout.discs, jnp.float32), disc_mask=pick(layout.disc_mask, bool),
